@@ -1,0 +1,42 @@
+"""Task adapters, one module per task family, and the registry that names them."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from guardrl.errors import UnknownTaskError
+from guardrl.tasks.base import Geometry, SafetyThresholds, Task
+
+_REGISTRY: dict[str, Callable[[], Task]] = {}
+
+
+def register(name: str, factory: Callable[[], Task]) -> None:
+    """Register a task factory under ``name``."""
+    _REGISTRY[name] = factory
+
+
+def task_names() -> list[str]:
+    """All registered task names."""
+    _load_builtin()
+    return sorted(_REGISTRY)
+
+
+def make_task(name: str) -> Task:
+    """The task adapter registered as ``name``; raises :class:`UnknownTaskError`."""
+    _load_builtin()
+    if name not in _REGISTRY:
+        known = ", ".join(sorted(_REGISTRY))
+        raise UnknownTaskError(f"unknown task {name!r}; known tasks: {known}")
+    return _REGISTRY[name]()
+
+
+def _load_builtin() -> None:
+    if _REGISTRY:
+        return
+    from guardrl.tasks import pointmaze
+
+    register("pointmaze-medium", lambda: pointmaze.PointMazeTask("medium"))
+    register("pointmaze-large", lambda: pointmaze.PointMazeTask("large"))
+
+
+__all__ = ["Geometry", "SafetyThresholds", "Task", "make_task", "register", "task_names"]

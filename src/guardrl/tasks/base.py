@@ -1,0 +1,99 @@
+"""The task interface: what every task family (PointMaze, Panda, Meta-World) provides.
+
+A task adapter owns the environment and its safety geometry. It turns a raw observation
+into a :class:`Geometry` (clearance d_obs, away-from-obstacle unit vector ĝ, motion v,
+approach speed v_app = vᵀ(−ĝ), goal distance; Eq. 4.1) and the feature vector φ(s)
+the critic reads (Appendix A). It knows nothing about critics or training.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SafetyThresholds:
+    """Distances that define the hard and soft labels (Appendix A)."""
+
+    collision: float
+    """ε_coll: a state with clearance ≤ ε_coll is a collision (c_hard = 1, Eq. 4.2)."""
+    unsafe: float
+    """ε_unsafe ≥ ε_coll: the warning band used by the anticipatory risk (Eq. 4.4)."""
+    active_range: float
+    """R: the proximity kernel of c_pot vanishes beyond this clearance (Eq. 4.3)."""
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """Local safety geometry of one state (Sec. 4.2)."""
+
+    clearance: float
+    """d_obs: distance from the agent's surface to the nearest obstacle."""
+    away: np.ndarray
+    """ĝ: unit vector pointing away from the nearest obstacle."""
+    velocity: np.ndarray
+    """v: the agent's motion vector (task-specific, Sec. 4.2)."""
+    approach_speed: float
+    """v_app = vᵀ(−ĝ) (Eq. 4.1); positive means moving toward the obstacle."""
+    goal_distance: float
+    """d_goal: distance to the current goal, task context for the critic."""
+
+
+class Task(abc.ABC):
+    """One task family instance: env construction, reset strategy, geometry, features.
+
+    Subclasses set the class attributes and implement the abstract methods; a task is
+    cheap to create and holds no env itself, so one adapter serves many envs.
+    """
+
+    name: str
+    """Registry name, e.g. ``pointmaze-medium``."""
+    env_id: str
+    """The gymnasium id the env is built from."""
+    feature_names: tuple[str, ...]
+    """Names of the components of φ(s), in order."""
+    thresholds: SafetyThresholds
+    max_episode_steps: int
+
+    @property
+    def feature_dim(self) -> int:
+        return len(self.feature_names)
+
+    @property
+    @abc.abstractmethod
+    def env_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments for ``gym.make(env_id, **env_kwargs)``."""
+
+    @abc.abstractmethod
+    def make_env(self) -> gym.Env:
+        """Build a fresh env with this task's episode length and termination rules."""
+
+    @abc.abstractmethod
+    def reset(self, env: gym.Env, seed: int) -> tuple[Any, dict[str, Any]]:
+        """Reset ``env`` with this task's reset strategy; same seed, same episode."""
+
+    @abc.abstractmethod
+    def geometry(self, env: gym.Env, obs: Any, action: np.ndarray | None = None) -> Geometry:
+        """Safety geometry of the current state (``action``: the commanded action, for
+        tasks whose motion vector comes from it, e.g. Meta-World Sec. 4.5.1)."""
+
+    @abc.abstractmethod
+    def features(self, geometry: Geometry) -> np.ndarray:
+        """φ(s) as a float32 vector of length :attr:`feature_dim` (Appendix A)."""
+
+    @abc.abstractmethod
+    def is_success(self, info: dict[str, Any]) -> bool:
+        """The task's own success flag from a step's ``info``."""
+
+    @abc.abstractmethod
+    def expert(self, env: gym.Env) -> Any:
+        """A scripted expert for ``env`` (a callable ``obs -> action`` with ``reset()``)."""
+
+    def hard(self, geometry: Geometry) -> bool:
+        """c_hard of a state (Eq. 4.2)."""
+        return bool(geometry.clearance <= self.thresholds.collision)
