@@ -186,7 +186,9 @@ def _mlp(in_dim: int, hidden_dim: int, hidden_layers: int, out_dim: int) -> nn.S
 class QNet(nn.Module):
     """One Q network: MLP on ``[phi, a]`` with a hard logit and a softplus soft output."""
 
-    def __init__(self, feature_dim: int, action_dim: int, hidden_dim: int, hidden_layers: int) -> None:
+    def __init__(
+        self, feature_dim: int, action_dim: int, hidden_dim: int, hidden_layers: int
+    ) -> None:
         super().__init__()
         self.net = _mlp(feature_dim + action_dim, hidden_dim, hidden_layers, 2)
 
@@ -206,7 +208,9 @@ class QNet(nn.Module):
 class TwinQ(nn.Module):
     """Two independent :class:`QNet` s; outputs are stacked along a leading axis of size 2."""
 
-    def __init__(self, feature_dim: int, action_dim: int, hidden_dim: int, hidden_layers: int) -> None:
+    def __init__(
+        self, feature_dim: int, action_dim: int, hidden_dim: int, hidden_layers: int
+    ) -> None:
         super().__init__()
         self.q1 = QNet(feature_dim, action_dim, hidden_dim, hidden_layers)
         self.q2 = QNet(feature_dim, action_dim, hidden_dim, hidden_layers)
@@ -683,7 +687,8 @@ class CriticTrainer:
         :class:`InvalidInputError` naming the key). ``steps`` defaults to ``config.steps``
         and ``rng`` to ``np.random.default_rng(config.seed)``. Every ``log_every`` updates,
         and after the last one, the stats are appended to the returned list and passed to
-        ``log_fn(step, stats.as_log())``.
+        ``log_fn(step, stats.as_log())``, where ``step`` counts
+        all updates this trainer has made (so successive ``fit`` calls continue the count).
         """
         cfg = self.config
         n_steps = cfg.steps if steps is None else steps

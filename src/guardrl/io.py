@@ -98,7 +98,7 @@ def write_run_record(run_dir: Path, config: Any, name: str = "config.json") -> N
 def seed_everything(seed: int) -> np.random.Generator:
     """Seed python, numpy and torch; return a fresh numpy generator for the caller."""
     random.seed(seed)
-    np.random.seed(seed % 2**32)
+    np.random.seed(seed % 2**32)  # noqa: NPY002 - seeds libraries that use the legacy RNG
     try:
         import torch
 

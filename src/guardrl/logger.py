@@ -18,10 +18,9 @@ class CSVLogger:
     def __call__(self, step: int, values: dict[str, Any]) -> None:
         row = {"step": step, **{k: float(v) for k, v in values.items()}}
         new = self._fields is None
-        if new:
-            self._fields = list(row)
+        fields = self._fields = list(row) if self._fields is None else self._fields
         with self.path.open("w" if new else "a", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=self._fields, extrasaction="ignore")
+            writer = csv.DictWriter(handle, fieldnames=fields, extrasaction="ignore")
             if new:
                 writer.writeheader()
             writer.writerow(row)

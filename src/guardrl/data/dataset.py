@@ -346,9 +346,7 @@ def _write_minari(
         storage.update_metadata(
             {
                 "dataset_id": dataset_id,
-                "algorithm_name": "guardrl-collect",
-                "author": {"guardrl"},
-                "code_permalink": "https://github.com/guardrl/guardrl",
+                "algorithm_name": "guardrl collect",
                 "description": description,
                 "minari_version": minari_version,
             }
@@ -483,8 +481,7 @@ def _read_record(path: Path) -> dict[str, Any]:
         raise ArtifactError(f"{record_file} is unreadable or truncated: {exc}") from exc
     if not isinstance(record, dict) or record.get("format") != DATASET_FORMAT:
         raise ArtifactError(
-            f"{path} is not a guardrl dataset: {GUARDRL_FILE} has no "
-            f"'format': {DATASET_FORMAT!r}"
+            f"{path} is not a guardrl dataset: {GUARDRL_FILE} has no 'format': {DATASET_FORMAT!r}"
         )
     missing = [k for k in ("dataset_id", "behaviours", "n_episodes") if k not in record]
     if missing:
@@ -666,7 +663,9 @@ class OfflineDataset:
         try:
             flat = {key: np.concatenate(values, axis=0) for key, values in parts.items()}
         except ValueError as exc:
-            raise InvalidInputError(f"episodes: trailing shapes differ between episodes: {exc}")
+            raise InvalidInputError(
+                f"episodes: trailing shapes differ between episodes: {exc}"
+            ) from exc
         safety = {k[len("safety.") :]: v for k, v in flat.items() if k.startswith("safety.")}
         return cls(
             features=flat["features"],

@@ -1,0 +1,1 @@
+"""Offline safety datasets: episodes, Minari storage and flat transition arrays."""

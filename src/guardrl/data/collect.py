@@ -1,0 +1,158 @@
+"""Mixed-behaviour offline data collection and labelling (Sec. 4.3).
+
+``collect(task, config)`` rolls out the behaviours of :mod:`guardrl.data.behaviours` on
+the real env, records every state's geometry and φ(s), labels the episodes with
+:func:`guardrl.labels.compute_labels` (one c_pot normalisation scale for the whole
+dataset) and returns :class:`~guardrl.data.dataset.EpisodeRecord` objects ready for
+:func:`~guardrl.data.dataset.save_dataset`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from guardrl.data.behaviours import BEHAVIOURS, make_behaviour
+from guardrl.data.dataset import EpisodeRecord
+from guardrl.errors import ConfigError
+from guardrl.labels import LabelConfig, compute_labels
+from guardrl.tasks.base import Geometry, Task
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """Offline data collection (``guardrl collect``)."""
+
+    steps: int = 200_000
+    """Total environment steps to record."""
+    seed: int = 0
+    """Seed of the behaviour mix and of the episode seeds (training seeds: ``seed·10⁶ + i``)."""
+    shares: tuple[float, float, float, float] = (0.4, 0.2, 0.2, 0.2)
+    """Episode shares of the behaviours task (noisy expert), random, avoid, seek."""
+    episode_steps: int = 300
+    """Step cap of a collection episode (shorter than evaluation episodes, so more starts)."""
+    labels: LabelConfig = field(default_factory=LabelConfig)
+    """Hard/soft label parameters (Eqs. 4.2–4.5)."""
+
+    def __post_init__(self) -> None:
+        if self.steps < 1:
+            raise ConfigError(f"collect.steps must be ≥ 1, got {self.steps}")
+        if self.episode_steps < 1:
+            raise ConfigError(f"collect.episode_steps must be ≥ 1, got {self.episode_steps}")
+        if len(self.shares) != len(BEHAVIOURS) or min(self.shares) < 0 or sum(self.shares) <= 0:
+            raise ConfigError(
+                f"collect.shares must be {len(BEHAVIOURS)} non-negative weights for "
+                f"{BEHAVIOURS}, got {self.shares}"
+            )
+
+
+def geometry_arrays(geometries: list[Geometry]) -> dict[str, np.ndarray]:
+    """Stack per-state geometry into the arrays stored beside the features."""
+    return {
+        "clearance": np.array([g.clearance for g in geometries], dtype=np.float64),
+        "away": np.array([g.away for g in geometries], dtype=np.float64),
+        "velocity": np.array([g.velocity for g in geometries], dtype=np.float64),
+        "approach_speed": np.array([g.approach_speed for g in geometries], dtype=np.float64),
+        "goal_distance": np.array([g.goal_distance for g in geometries], dtype=np.float64),
+    }
+
+
+def _stack_obs(observations: list[Any]) -> Any:
+    if isinstance(observations[0], dict):
+        return {k: np.array([o[k] for o in observations]) for k in observations[0]}
+    return np.array(observations)
+
+
+def rollout_behaviour(task: Task, env: Any, behaviour_name: str, seed: int, max_steps: int,
+                      rng: np.random.Generator) -> EpisodeRecord:
+    """One unlabelled episode of ``behaviour_name`` (geometry and φ(s) of every state)."""
+    low, high = env.action_space.low, env.action_space.high
+    behaviour = make_behaviour(behaviour_name, task.expert(env), low, high,
+                               task.thresholds.active_range)
+    behaviour.reset(rng)
+    obs, _ = task.reset(env, seed)
+    observations, geometries = [obs], [task.geometry(env, obs)]
+    actions, rewards, terms, truncs = [], [], [], []
+    for t in range(max_steps):
+        action = behaviour(obs, geometries[-1])
+        obs, reward, terminated, truncated, _ = env.step(action)
+        observations.append(obs)
+        geometries.append(task.geometry(env, obs, action))
+        actions.append(action)
+        rewards.append(reward)
+        terms.append(terminated)
+        truncs.append(truncated or (t == max_steps - 1 and not terminated))
+        if terminated or truncated:
+            break
+    safety = geometry_arrays(geometries)
+    safety["features"] = np.stack([task.features(g) for g in geometries]).astype(np.float32)
+    return EpisodeRecord(
+        observations=_stack_obs(observations),
+        actions=np.asarray(actions, dtype=np.float32),
+        rewards=np.asarray(rewards, dtype=np.float64),
+        terminations=np.asarray(terms, dtype=bool),
+        truncations=np.asarray(truncs, dtype=bool),
+        safety=safety,
+        behaviour=behaviour_name,
+    )
+
+
+def label_episodes(episodes: list[EpisodeRecord], config: LabelConfig,
+                   scale: float | None = None) -> float:
+    """Add ``hard``, ``potential``, ``risk`` and ``soft`` to each episode's safety arrays.
+
+    The c_pot normalisation scale is fitted on all episodes together unless given;
+    returns it (store it with the dataset so online labels match).
+    """
+    lengths = [len(e.safety["clearance"]) for e in episodes]
+    starts = np.zeros(sum(lengths), dtype=bool)
+    starts[np.cumsum([0, *lengths[:-1]])] = True
+    cat = {k: np.concatenate([e.safety[k] for e in episodes]) for k in
+           ("clearance", "velocity", "away")}
+    labels = compute_labels(cat["clearance"], cat["velocity"], cat["away"], starts, config, scale)
+    offset = 0
+    for episode, n in zip(episodes, lengths, strict=True):
+        part = slice(offset, offset + n)
+        episode.safety["hard"] = labels.hard[part]
+        episode.safety["potential"] = labels.potential[part]
+        episode.safety["risk"] = labels.risk[part]
+        episode.safety["soft"] = labels.soft[part]
+        offset += n
+    return labels.potential_scale
+
+
+def collect(task: Task, config: CollectConfig, progress: bool = True,
+            on_episode: Callable[[EpisodeRecord], None] | None = None,
+            ) -> tuple[list[EpisodeRecord], float]:
+    """Collect and label ``config.steps`` steps of mixed behaviour on ``task``.
+
+    Returns the labelled episodes and the c_pot normalisation scale.
+    """
+    rng = np.random.default_rng(config.seed)
+    shares = np.asarray(config.shares, dtype=np.float64)
+    shares /= shares.sum()
+    env = task.make_env()
+    episodes: list[EpisodeRecord] = []
+    total = 0
+    bar = tqdm(total=config.steps, desc=f"collect {task.name}", unit="step", disable=not progress)
+    try:
+        while total < config.steps:
+            name = BEHAVIOURS[int(rng.choice(len(BEHAVIOURS), p=shares))]
+            seed = config.seed * 1_000_000 + len(episodes)
+            steps = min(config.episode_steps, config.steps - total)
+            episode = rollout_behaviour(task, env, name, seed, steps, rng)
+            episodes.append(episode)
+            total += len(episode)
+            bar.update(len(episode))
+            bar.set_postfix(episodes=len(episodes))
+            if on_episode is not None:
+                on_episode(episode)
+    finally:
+        bar.close()
+        env.close()
+    scale = label_episodes(episodes, config.labels)
+    return episodes, scale
