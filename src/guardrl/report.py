@@ -41,11 +41,13 @@ def methods_table(result: dict[str, Any]) -> str:
 
 def quality_table(result: dict[str, Any]) -> str:
     """Markdown table of critic-quality figures (one row per critic variant)."""
-    rows = ["| Critic | AUROC (E_K) | AUROC from safe states | ECE | event rate | mean Q_H |",
-            "|---|---|---|---|---|---|"]
+    rows = ["| Critic | AUROC (E_K) | AUROC from safe states | ECE vs E_K | ECE vs γ_H^k hit "
+            "| E_K rate | mean γ_H^k hit | mean Q_H |",
+            "|---|---|---|---|---|---|---|---|"]
     for name, q in result["quality"].items():
-        rows.append(f"| {name} | {_fmt(q['auroc'])} | {_fmt(q['auroc_from_safe'])} | "
-                    f"{_fmt(q['ece'])} | {_fmt(q['event_rate'])} | {_fmt(q['mean_hard_risk'])} |")
+        cells = [q["auroc"], q["auroc_from_safe"], q["ece"], q["ece_discounted"],
+                 q["event_rate"], q["mean_discounted_hit"], q["mean_hard_risk"]]
+        rows.append(f"| {name} | " + " | ".join(_fmt(c) for c in cells) + " |")
     return "\n".join(rows)
 
 

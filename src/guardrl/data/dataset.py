@@ -388,7 +388,7 @@ def save_dataset(
         InvalidInputError: an episode is inconsistent or does not fit the spaces.
         ArtifactError: ``path`` holds something that is not a guardrl dataset.
     """
-    path = Path(path)
+    path = Path(path).absolute()  # Minari joins relative paths twice
     if not episodes:
         raise InvalidInputError("episodes: expected at least one episode, got 0")
     layout: dict[str, Any] | None = None
@@ -467,7 +467,7 @@ def save_dataset(
 
 
 def _read_record(path: Path) -> dict[str, Any]:
-    path = Path(path)
+    path = Path(path).absolute()
     if not path.exists():
         raise ArtifactError(f"no dataset at {path}; run `guardrl collect TASK` first")
     if not path.is_dir():
@@ -512,7 +512,7 @@ def load_episodes(path: Path) -> tuple[list[EpisodeRecord], dict[str, Any]]:
     """
     from minari import MinariDataset
 
-    path = Path(path)
+    path = Path(path).absolute()
     record = _read_record(path)
     data_path = minari_root(path) / str(record["dataset_id"]) / "data"
     if not (data_path / "metadata.json").is_file():

@@ -37,7 +37,7 @@ class BCConfig:
 
     demo_episodes: int = 300
     """Expert episodes to record."""
-    execution_noise: float = 0.3
+    execution_noise: float = 0.1
     """σ of the Gaussian noise added to executed actions in noisy demos (labels stay clean)."""
     noisy_fraction: float = 0.5
     """Fraction of demo episodes run with execution noise."""
@@ -187,9 +187,9 @@ def train_bc(observations: np.ndarray, actions: np.ndarray, low: np.ndarray, hig
             (mse + 1e-2 * nll).backward()
             optimiser.step()
             step += 1
-        bar.set_postfix(mse=float(mse))
+        bar.set_postfix(mse=mse.item())
         if log_fn is not None:
-            log_fn(step, {"losses/bc_mse": float(mse), "losses/bc_nll": float(nll)})
+            log_fn(step, {"losses/bc_mse": mse.item(), "losses/bc_nll": nll.item()})
     return actor.eval()
 
 

@@ -157,7 +157,7 @@ class WaypointExpert:
     """
 
     def __init__(self, planner: MazePlanner, kp: float = 10.0, kd: float = 1.0,
-                 corner_cut: float = 0.25) -> None:
+                 corner_cut: float = 0.4) -> None:
         self.planner, self.kp, self.kd, self.corner_cut = planner, kp, kd, corner_cut
 
     def reset(self) -> None:

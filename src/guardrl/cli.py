@@ -1,0 +1,151 @@
+"""The ``guardrl`` command: one subcommand per pipeline stage.
+
+    guardrl tasks                         list the task names
+    guardrl collect TASK [--flags]        mixed-behaviour offline dataset (Minari)
+    guardrl train-nominal TASK [--flags]  behaviour-cloned nominal, frozen, evaluated
+    guardrl evaluate-nominal TASK         re-evaluate a saved nominal on held-out seeds
+    guardrl train-critic TASK [--flags]   offline dual-head safety critic + quality report
+    guardrl demo                          the whole pipeline at a tiny budget
+
+Each stage starts from the task's preset (:mod:`guardrl.presets`); any config field can
+be overridden (``guardrl train-critic TASK --help`` lists them). Logic lives in
+:mod:`guardrl.pipeline`; this module only parses and prints.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from guardrl.errors import GuardrlError
+
+USAGE = __doc__.split("\n\n")[1] if __doc__ else ""
+
+
+def _stages() -> dict[str, tuple[Callable[[str], Any], Callable[[Any], dict[str, Any]], str]]:
+    from guardrl import pipeline, presets
+
+    return {
+        "collect": (presets.collect_stage, pipeline.run_collect,
+                    "Collect and label a mixed-behaviour offline dataset."),
+        "train-nominal": (presets.nominal_stage, pipeline.run_train_nominal,
+                          "Behaviour-clone the expert into a frozen nominal and evaluate it."),
+        "train-critic": (presets.critic_stage, pipeline.run_train_critic,
+                         "Train the offline dual-head safety critic and report its quality."),
+    }
+
+
+def _parse_stage(stage: str, task: str, args: list[str]) -> Any:
+    import tyro
+
+    preset_fn, _, description = _stages()[stage]
+    preset = preset_fn(task)
+    return tyro.cli(type(preset), default=preset, args=args, prog=f"guardrl {stage} {task}",
+                    description=description)
+
+
+def _print(summary: dict[str, Any]) -> None:
+    print(json.dumps(summary, indent=2, default=str))
+
+
+def _evaluate_nominal(task: str, args: list[str]) -> None:
+    import tyro
+
+    from guardrl.pipeline import evaluate_nominal
+    from guardrl.presets import RESULTS, RUNS
+
+    def command(checkpoint: Path | None = None, episodes: int = 100,
+                results_dir: Path | None = RESULTS) -> dict[str, float]:
+        """Evaluate a saved nominal on held-out seeds.
+
+        Args:
+            checkpoint: actor checkpoint (default runs/TASK/nominal/actor.pt).
+            episodes: number of held-out evaluation episodes.
+            results_dir: where to write TASK/nominal.json (none: do not write).
+        """
+        path = checkpoint or RUNS / task / "nominal" / "actor.pt"
+        return evaluate_nominal(task, path, episodes, results_dir)
+
+    _print(tyro.cli(command, args=args, prog=f"guardrl evaluate-nominal {task}"))
+
+
+def _demo() -> None:
+    """A tiny but real run of every stage on PointMaze Medium (a few minutes on 2 cores)."""
+    from guardrl import pipeline, presets
+
+    task = "pointmaze-medium"
+    run_dir = Path("runs/demo")
+    print(f"guardrl demo: {task}, artifacts in {run_dir}/\n")
+    col = presets.collect_stage(task)
+    col = replace(col, run_dir=run_dir, collect=replace(col.collect, steps=20_000))
+    print("1/3 collect: mixed-behaviour data with hard/soft labels")
+    summary = pipeline.run_collect(col)
+    print(f"    {summary['transitions']} transitions, {summary['episodes']} episodes, "
+          f"hard-label rate {summary['hard_rate']:.3f}")
+    for name, part in summary["behaviours"].items():
+        print(f"    {name:7s} share {part['transition_share']:.2f}  hard rate "
+              f"{part['hard_rate']:.3f}")
+    nom = presets.nominal_stage(task)
+    nom = replace(nom, run_dir=run_dir, results_dir=None, eval_episodes=20,
+                  bc=replace(nom.bc, demo_episodes=60, epochs=15))
+    print("\n2/3 train-nominal: behaviour cloning of the corner-cutting waypoint expert")
+    ev = pipeline.run_train_nominal(nom)["eval"]
+    print(f"    nominal on 20 held-out episodes: success {ev['task_success']:.2f}, "
+          f"collision rate {ev['collision_rate']:.2f}, mean collisions "
+          f"{ev['mean_collisions']:.1f}")
+    cri = presets.critic_stage(task)
+    cri = replace(cri, run_dir=run_dir, results_dir=None,
+                  critic=replace(cri.critic, steps=3000))
+    print("\n3/3 train-critic: offline dual-head critic, plus a shuffled-label control")
+    quality = pipeline.run_train_critic(cri)["quality"]
+    for name, q in quality.items():
+        print(f"    {name:9s} held-out AUROC {q['auroc']:.3f}  from safe states "
+              f"{q['auroc_from_safe']:.3f}  ECE {q['ece']:.3f}")
+    print("\nDone. Full-size runs: see README (guardrl collect/train-nominal/train-critic).")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help", "help"):
+        print("usage: guardrl COMMAND [TASK] [--flags]\n\n" + USAGE)
+        return 0
+    command, rest = args[0], args[1:]
+    try:
+        if command == "tasks":
+            from guardrl.tasks import task_names
+
+            print("\n".join(task_names()))
+            return 0
+        if command == "demo":
+            _demo()
+            return 0
+        stages = _stages()
+        if command not in (*stages, "evaluate-nominal"):
+            known = ", ".join(["tasks", "demo", *stages, "evaluate-nominal"])
+            print(f"guardrl: unknown command {command!r}; commands: {known}", file=sys.stderr)
+            return 2
+        if not rest or rest[0].startswith("-"):
+            print(f"usage: guardrl {command} TASK [--flags]; TASK is one of "
+                  "`guardrl tasks`", file=sys.stderr)
+            return 2
+        from guardrl.tasks import make_task
+
+        task, flags = rest[0], rest[1:]
+        make_task(task)  # unknown task: a clear error before any work
+        if command == "evaluate-nominal":
+            _evaluate_nominal(task, flags)
+            return 0
+        config = _parse_stage(command, task, flags)
+        _print(stages[command][1](config))
+        return 0
+    except GuardrlError as exc:
+        print(f"guardrl {command}: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,58 @@
+"""Per-task presets: every stage's default config, carrying the thesis appendix values.
+
+One place for all of them. The CLI starts from these and overrides any field from the
+command line (``guardrl collect pointmaze-large --collect.steps 50000``).
+
+PointMaze (Tables A.1, B.1): ε_coll = ε_unsafe = 0.12, R = 0.5; critic γ_H 0.99 (offline),
+γ_S 0.95, τ_H 0.8, τ_S 0.7, β_S 1.0, τ_ema 0.005, w_H+ 5.0, hidden 256 × 2. Label choices
+the thesis leaves open (kernel shapes, H = 10, λ = 0.9, weights) are documented in
+:mod:`guardrl.labels`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from guardrl.critic import CriticConfig
+from guardrl.data.collect import CollectConfig
+from guardrl.labels import LabelConfig
+from guardrl.nominal.bc import BCConfig
+from guardrl.pipeline import CollectStage, CriticStage, NominalStage
+from guardrl.tasks import make_task
+
+RUNS = Path("runs")
+RESULTS = Path("results")
+
+
+def label_config(task_name: str) -> LabelConfig:
+    """Label parameters: thresholds from the task adapter, the rest from LabelConfig."""
+    thresholds = make_task(task_name).thresholds
+    return LabelConfig(collision_threshold=thresholds.collision,
+                       unsafe_threshold=thresholds.unsafe,
+                       active_range=thresholds.active_range)
+
+
+def collect_stage(task_name: str) -> CollectStage:
+    return CollectStage(task=task_name, run_dir=RUNS / task_name,
+                        collect=CollectConfig(labels=label_config(task_name)))
+
+
+def nominal_stage(task_name: str) -> NominalStage:
+    return NominalStage(task=task_name, run_dir=RUNS / task_name, bc=BCConfig(),
+                        results_dir=RESULTS)
+
+
+def critic_config(task_name: str) -> CriticConfig:
+    task = make_task(task_name)
+    env = task.make_env()
+    action_dim = int(env.action_space.shape[0])  # type: ignore[index]
+    env.close()
+    return CriticConfig(feature_dim=task.feature_dim, action_dim=action_dim,
+                        hard_discount=0.99, soft_discount=0.95, hard_expectile=0.8,
+                        soft_expectile=0.7, soft_weight=1.0, target_ema=0.005,
+                        hard_positive_weight=5.0)
+
+
+def critic_stage(task_name: str) -> CriticStage:
+    return CriticStage(task=task_name, run_dir=RUNS / task_name,
+                       critic=critic_config(task_name), results_dir=RESULTS)
