@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test demo lint typecheck venv clean bench-nominal bench-critic
+.PHONY: test demo lint venv clean bench-pointmaze bench-pointmaze-medium bench-pointmaze-large
 
 venv: $(STAMP)
 
@@ -29,3 +29,12 @@ demo: $(STAMP)
 
 clean:
 	rm -rf $(VENV) runs/demo
+
+# Full-size PointMaze data pipeline (Issue 2 figures): dataset, nominal (100 held-out
+# episodes -> results/TASK/nominal.json), offline critic (-> results/TASK/critic_quality.json).
+bench-pointmaze: bench-pointmaze-medium bench-pointmaze-large
+
+bench-pointmaze-medium bench-pointmaze-large: bench-pointmaze-%: $(STAMP)
+	OMP_NUM_THREADS=1 $(BIN)/guardrl collect pointmaze-$* --no-progress
+	OMP_NUM_THREADS=1 $(BIN)/guardrl train-nominal pointmaze-$* --no-progress
+	OMP_NUM_THREADS=1 $(BIN)/guardrl train-critic pointmaze-$* --no-progress

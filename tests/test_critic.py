@@ -166,9 +166,10 @@ def test_evaluate_matches_manual_computation_from_both_nets() -> None:
         h2, s2 = critic.q.q2(phi, a)
         risk, cost, dis = critic.evaluate(phi, a)
     assert risk.shape == cost.shape == dis.shape == (32,)
-    assert torch.allclose(risk, torch.sigmoid(torch.maximum(h1, h2)))
-    assert torch.allclose(cost, torch.minimum(s1, s2))
-    assert torch.allclose(dis, (torch.sigmoid(h1) - torch.sigmoid(h2)).abs())
+    # the twin may be evaluated as one batched matmul: equal up to float rounding
+    assert torch.allclose(risk, torch.sigmoid(torch.maximum(h1, h2)), atol=1e-6)
+    assert torch.allclose(cost, torch.minimum(s1, s2), atol=1e-6)
+    assert torch.allclose(dis, (torch.sigmoid(h1) - torch.sigmoid(h2)).abs(), atol=1e-6)
     assert bool((cost >= 0).all())
     # target starts as an exact copy
     tgt_risk, tgt_cost = critic.target_values(phi, a)

@@ -305,3 +305,12 @@ def test_label_config_rejects_bad_values(overrides: dict[str, float]) -> None:
 def test_config_error_is_value_error() -> None:
     with pytest.raises(ValueError, match="risk_discount"):
         LabelConfig(risk_discount=1.0)
+
+
+def test_anticipatory_risk_on_episodes_shorter_than_the_horizon() -> None:
+    from guardrl.labels import LabelConfig, anticipatory_risk
+
+    risk = anticipatory_risk(np.array([0.05, 0.05, 0.5]), np.array([True, False, False]),
+                             LabelConfig(horizon=10, risk_discount=0.5))
+    # t=2: only itself (safe) -> 0; t=1: (1 + 0)/(1 + .5); t=0: (1 + .5)/(1 + .5 + .25)
+    np.testing.assert_allclose(risk, [1.5 / 1.75, 1 / 1.5, 0.0])

@@ -471,7 +471,9 @@ def test_expert_target_blends_waypoints(medium: tuple[PointMazeTask, gym.Env[Any
     expert = task.expert(env)
     goal = _centre(1, 5)
     start = _centre(3, 2)
-    expected = 0.75 * _centre(3, 3) + 0.25 * _centre(3, 4)
+    cut = expert.corner_cut
+    assert 0.0 < cut < 1.0
+    expected = (1 - cut) * _centre(3, 3) + cut * _centre(3, 4)
     np.testing.assert_allclose(expert.target(start, goal), expected)
 
 

@@ -151,7 +151,7 @@ def anticipatory_risk(clearance: np.ndarray, episode_starts: np.ndarray,
     episode = np.cumsum(starts) - 1
     risk_sum = np.zeros(n)
     norm = np.zeros(n)
-    for k in range(config.horizon):
+    for k in range(min(config.horizon, n)):
         weight = config.risk_discount**k
         same = np.zeros(n, dtype=bool)
         same[: n - k] = episode[k:] == episode[: n - k]

@@ -18,6 +18,8 @@ from typing import Any, Literal
 import gymnasium as gym
 import numpy as np
 
+from guardrl.errors import InvalidInputError
+from guardrl.io import check_finite
 from guardrl.tasks.base import Geometry, SafetyThresholds, Task
 
 BALL_RADIUS = 0.1
@@ -244,11 +246,25 @@ class PointMazeTask(Task):
         start, goal, _ = pairs[int(rng.choice(members))]
         return start, goal
 
-    def geometry(self, env: gym.Env, obs: Any, action: np.ndarray | None = None) -> Geometry:
+    @staticmethod
+    def _unpack(obs: Any) -> tuple[np.ndarray, np.ndarray]:
+        """(state [x, y, vx, vy], goal [x, y]) of a PointMaze dict observation, validated."""
+        if not isinstance(obs, dict) or "observation" not in obs or "desired_goal" not in obs:
+            raise InvalidInputError(
+                "PointMaze observation: expected a dict with 'observation' and 'desired_goal', "
+                f"got {type(obs).__name__}"
+            )
         state = np.asarray(obs["observation"], dtype=np.float64)
+        goal = np.asarray(obs["desired_goal"], dtype=np.float64)
+        check_finite("PointMaze observation['observation']", state, (4,))
+        check_finite("PointMaze observation['desired_goal']", goal, (2,))
+        return state, goal
+
+    def geometry(self, env: gym.Env, obs: Any, action: np.ndarray | None = None) -> Geometry:
+        state, goal = self._unpack(obs)
         position, velocity = state[:2], state[2:4]
         distance, away = self.walls(env).nearest(position)
-        goal_distance = float(np.linalg.norm(np.asarray(obs["desired_goal"]) - position))
+        goal_distance = float(np.linalg.norm(goal - position))
         return Geometry(
             clearance=distance - BALL_RADIUS,
             away=away,
@@ -279,8 +295,7 @@ class PointMazeTask(Task):
         w₁, w₂ are the next two BFS waypoints, so the learned actor only has to imitate
         the expert's tracking behaviour, not rediscover the maze's topology.
         """
-        state = np.asarray(obs["observation"], dtype=np.float64)
-        goal = np.asarray(obs["desired_goal"], dtype=np.float64)
+        state, goal = self._unpack(obs)
         planner, position = self.planner(env), state[:2]
         near = planner.waypoint(position, goal, 1)
         far = planner.waypoint(position, goal, 2)
