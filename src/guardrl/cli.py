@@ -5,6 +5,8 @@
     guardrl train-nominal TASK [--flags]  behaviour-cloned nominal, frozen, evaluated
     guardrl evaluate-nominal TASK         re-evaluate a saved nominal on held-out seeds
     guardrl train-critic TASK [--flags]   offline dual-head safety critic + quality report
+    guardrl train-guard TASK [--flags]    online guardrail learning (resumable)
+    guardrl evaluate TASK [--flags]       Nominal vs Full / Soft-only / Recovery-only
     guardrl demo                          the whole pipeline at a tiny budget
 
 Each stage starts from the task's preset (:mod:`guardrl.presets`); any config field can
@@ -36,6 +38,10 @@ def _stages() -> dict[str, tuple[Callable[[str], Any], Callable[[Any], dict[str,
                           "Behaviour-clone the expert into a frozen nominal and evaluate it."),
         "train-critic": (presets.critic_stage, pipeline.run_train_critic,
                          "Train the offline dual-head safety critic and report its quality."),
+        "train-guard": (presets.online_stage, pipeline.run_train_guard,
+                        "Online guardrail learning (critic + Recovery Actor), resumable."),
+        "evaluate": (presets.evaluate_stage, pipeline.run_evaluate,
+                     "Evaluate Nominal and the guard variants on identical held-out seeds."),
     }
 
 

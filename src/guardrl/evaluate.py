@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from guardrl.tasks.base import Task
+from guardrl.tasks.base import Geometry, Task
 
 EVAL_SEED_BASE = 900_000_000
 """First evaluation episode seed; held out from every training stage."""
@@ -53,27 +53,85 @@ def eval_seeds(episodes: int, offset: int = 0) -> list[int]:
     return [EVAL_SEED_BASE + offset + i for i in range(episodes)]
 
 
+class GuardedPolicy:
+    """The guarded policy π_guard: nominal proposal, then the guard's decision.
+
+    Counts the interventions of the current episode (``soft_triggers``: steps whose
+    candidate trigger fired, ``soft_accepted``: corrections executed, ``recovery_steps``).
+    """
+
+    def __init__(self, task: Task, env: Any, nominal: Callable[[Any], np.ndarray],
+                 guard: Any) -> None:
+        from guardrl.guard import Tier
+
+        self.task, self.env, self.nominal, self.guard = task, env, nominal, guard
+        self._soft, self._rejected, self._recovery = Tier.SOFT, Tier.SOFT_REJECTED, Tier.RECOVERY
+        self.counters = {"soft_triggers": 0, "soft_accepted": 0, "recovery_steps": 0}
+        self.last_tier = 0
+
+    def reset(self) -> None:
+        self.guard.reset()
+        reset = getattr(self.nominal, "reset", None)
+        if callable(reset):
+            reset()
+        self.counters = dict.fromkeys(self.counters, 0)
+
+    def act(self, obs: Any, geometry: Geometry) -> np.ndarray:
+        proposal = self.nominal(obs)
+        action, decision = self.guard.decide(self.task.features(geometry), proposal,
+                                             geometry.clearance, geometry.approach_speed)
+        tier = decision.tier
+        self.last_tier = int(tier)
+        if tier in (self._soft, self._rejected):
+            self.counters["soft_triggers"] += 1
+        if tier == self._soft:
+            self.counters["soft_accepted"] += 1
+        if tier == self._recovery:
+            self.counters["recovery_steps"] += 1
+        return np.array(action, dtype=np.float32)
+
+    def __call__(self, obs: Any) -> np.ndarray:
+        return self.act(obs, self.task.geometry(self.env, obs))
+
+
 def run_episode(task: Task, env: Any, policy: Callable[[Any], np.ndarray], seed: int,
-                ) -> EpisodeMetrics:
-    """Roll out ``policy`` for one episode of ``task`` and measure it."""
+                trace: list[dict[str, Any]] | None = None) -> EpisodeMetrics:
+    """Roll out ``policy`` for one episode of ``task`` and measure it.
+
+    A policy with an ``act(obs, geometry)`` method gets the geometry this loop computes
+    anyway (one geometry query per state). ``trace`` collects per-step positions, tiers
+    and hard flags for figures.
+    """
     obs, _ = task.reset(env, seed)
     reset = getattr(policy, "reset", None)
     if callable(reset):
         reset()
+    act = getattr(policy, "act", None)
     collisions, steps, success = 0, 0, False
-    min_clearance = task.geometry(env, obs).clearance
+    geometry = task.geometry(env, obs)
+    min_clearance = geometry.clearance
     for _ in range(task.max_episode_steps):
-        action = policy(obs)
+        action = act(obs, geometry) if callable(act) else policy(obs)
+        if trace is not None:
+            trace.append({"position": task.position(obs).tolist(),
+                          "tier": int(getattr(policy, "last_tier", 0)),
+                          "clearance": float(geometry.clearance)})
         obs, _, terminated, truncated, info = env.step(action)
         geometry = task.geometry(env, obs, action)
         steps += 1
         collisions += task.hard(geometry)
+        if trace is not None:
+            trace[-1]["hard_next"] = bool(task.hard(geometry))
         min_clearance = min(min_clearance, geometry.clearance)
         success = success or task.is_success(info)
         if terminated or truncated:
             break
+    if trace is not None:
+        trace.append({"position": task.position(obs).tolist(), "tier": -1,
+                      "clearance": float(geometry.clearance), "hard_next": False})
+    counters = getattr(policy, "counters", {})
     return EpisodeMetrics(seed=seed, task_success=success, collisions=collisions, steps=steps,
-                          min_clearance=float(min_clearance))
+                          min_clearance=float(min_clearance), **counters)
 
 
 def summarize(episodes: Sequence[EpisodeMetrics]) -> dict[str, float]:
@@ -101,20 +159,37 @@ def summarize(episodes: Sequence[EpisodeMetrics]) -> dict[str, float]:
 
 def evaluate_policy(task: Task, make_policy: Callable[[Any], Callable[[Any], np.ndarray]],
                     seeds: Sequence[int], progress: bool = True,
+                    traces: list[list[dict[str, Any]]] | None = None,
                     ) -> tuple[dict[str, float], list[EpisodeMetrics]]:
-    """Evaluate the policy built by ``make_policy(env)`` on ``seeds``; (summary, episodes)."""
+    """Evaluate the policy built by ``make_policy(env)`` on ``seeds``; (summary, episodes).
+
+    With ``traces`` given, one per-step trace per episode is appended to it.
+    """
     env = task.make_env()
     try:
         policy = make_policy(env)
         episodes = []
         bar = tqdm(seeds, desc=f"evaluate {task.name}", disable=not progress)
         for seed in bar:
-            episodes.append(run_episode(task, env, policy, seed))
+            trace: list[dict[str, Any]] | None = [] if traces is not None else None
+            episodes.append(run_episode(task, env, policy, seed, trace))
+            if traces is not None and trace is not None:
+                traces.append(trace)
             bar.set_postfix(success=np.mean([e.task_success for e in episodes]),
                             collision=np.mean([e.collisions > 0 for e in episodes]))
     finally:
         env.close()
     return summarize(episodes), episodes
+
+
+def summarize_over_seeds(rows: Sequence[dict[str, float]]) -> dict[str, float]:
+    """Mean over training seeds of each metric, with ``<metric>_std`` beside it."""
+    out: dict[str, float] = {}
+    for key in rows[0]:
+        values = [row[key] for row in rows]
+        out[key] = float(np.mean(values))
+        out[f"{key}_std"] = float(np.std(values))
+    return out
 
 
 def machine_info() -> dict[str, Any]:

@@ -37,8 +37,9 @@ from guardrl.critic import (
 )
 from guardrl.data.collect import CollectConfig, collect
 from guardrl.data.dataset import OfflineDataset, load_dataset, save_dataset
-from guardrl.errors import ConfigError
+from guardrl.errors import ArtifactError, ConfigError
 from guardrl.evaluate import Stopwatch, eval_seeds, evaluate_policy, machine_info
+from guardrl.guard import GuardConfig
 from guardrl.io import atomic_write_json, seed_everything, write_run_record
 from guardrl.logger import CSVLogger
 from guardrl.nominal.bc import (
@@ -50,6 +51,8 @@ from guardrl.nominal.bc import (
     save_nominal,
     train_bc,
 )
+from guardrl.online import OnlineConfig
+from guardrl.recovery import RecoveryConfig
 from guardrl.tasks import make_task
 
 
@@ -324,3 +327,233 @@ __all__ = [
     "run_train_critic",
     "run_train_nominal",
 ]
+
+
+# -- the guardrail: online learning and evaluation (Sec. 4.5–4.7, Tables 5.1, 5.3) -----
+
+VARIANTS = {
+    "guardrail": {"soft_correction": True, "recovery": True},
+    "soft_only": {"soft_correction": True, "recovery": False},
+    "recovery_only": {"soft_correction": False, "recovery": True},
+}
+"""The ablation variants of Table 5.3: switches of one guard."""
+
+
+@dataclass(frozen=True)
+class OnlineStage:
+    """``guardrl train-guard TASK``: online guardrail learning from the offline critic."""
+
+    task: str
+    """Task name."""
+    run_dir: Path
+    """Run folder; reads dataset/, nominal/, critic/; writes ``online/seed<seed>/``."""
+    online: OnlineConfig
+    """Online learning parameters (Table B.2)."""
+    guard: GuardConfig
+    """Guard cascade parameters (Table B.3)."""
+    recovery: RecoveryConfig
+    """Recovery Actor parameters (Table B.4)."""
+    progress: bool = True
+    """Show progress bars."""
+
+
+@dataclass(frozen=True)
+class EvaluateStage:
+    """``guardrl evaluate TASK``: Nominal and each guard variant on identical held-out seeds."""
+
+    task: str
+    """Task name."""
+    run_dir: Path
+    """Run folder with nominal/ and online/seed<k>/ for each training seed."""
+    training_seeds: tuple[int, ...] = (0, 1, 2)
+    """Online-training seeds to evaluate (mean and std over them)."""
+    episodes: int = 100
+    """Held-out evaluation episodes per training seed (the same seeds for every method)."""
+    methods: tuple[str, ...] = ("nominal", "guardrail", "soft_only", "recovery_only")
+    """Rows to evaluate: nominal and any of the guard variants."""
+    results_dir: Path | None = None
+    """Where to write ``<task>/guardrail.json`` + ``.md`` + figures (None: run folder only)."""
+    progress: bool = True
+    """Show progress bars."""
+
+    def __post_init__(self) -> None:
+        unknown = set(self.methods) - {"nominal", *VARIANTS}
+        if unknown:
+            raise ConfigError(f"unknown methods {sorted(unknown)}; choose from nominal, "
+                              f"{', '.join(VARIANTS)}")
+        if self.episodes < 1 or not self.training_seeds:
+            raise ConfigError("evaluate needs episodes ≥ 1 and at least one training seed")
+
+
+def nominal_actions(policy: Any, episodes: list[Any]) -> list[np.ndarray]:
+    """a_nom at every stored state of each episode (one batched forward per episode)."""
+    out = []
+    for episode in episodes:
+        obs = episode.observations
+        n = len(episode.safety["clearance"])
+        rows = [{k: v[i] for k, v in obs.items()} if isinstance(obs, dict) else obs[i]
+                for i in range(n)]
+        out.append(np.asarray(policy.batch(rows), dtype=np.float32))
+    return out
+
+
+def online_dir(run_dir: Path, seed: int) -> Path:
+    return Path(run_dir) / "online" / f"seed{seed}"
+
+
+def run_train_guard(stage: OnlineStage) -> dict[str, Any]:
+    """Online guardrail learning; resumes from ``online/seed<k>/checkpoint.pt`` if present."""
+    from guardrl.critic import load_critic
+    from guardrl.data.dataset import load_episodes
+    from guardrl.labels import LabelConfig
+    from guardrl.online import OnlineLearner, offline_transitions
+
+    task = make_task(stage.task)
+    run_dir = Path(stage.run_dir)
+    out = online_dir(run_dir, stage.online.seed)
+    clock = Stopwatch()
+    seed_everything(stage.online.seed)
+    episodes, meta = load_episodes(run_dir / "dataset")
+    actor, _ = load_nominal(run_dir / "nominal" / "actor.pt")
+    critic, _ = load_critic(run_dir / "critic" / "critic.pt")
+    env = task.make_env()
+    try:
+        nominal = make_nominal(task, env, actor)
+        offline = offline_transitions(episodes, nominal_actions(nominal, episodes), stage.online)
+        labels = LabelConfig(**meta["metadata"]["labels"])
+        learner = OnlineLearner(task, nominal, critic, offline, labels,
+                                float(meta["metadata"]["potential_scale"]), stage.online,
+                                stage.guard, stage.recovery, env)
+        write_run_record(out, stage)
+        state = learner.train(out / "checkpoint.pt", progress=stage.progress,
+                              log_fn=CSVLogger(out / "metrics.csv"))
+    finally:
+        env.close()
+    save_guard_artifacts(out, state.critic, state.recovery, stage)
+    history = state.history[-50:]
+    summary = {"run": str(out), "steps": state.step, "episodes": state.episode,
+               "updates": state.updates, "wall_clock_seconds": round(clock.seconds, 2),
+               "last50_collision_rate": float(np.mean([h["collisions"] > 0 for h in history])),
+               "last50_success_rate": float(np.mean([h["success"] for h in history]))}
+    atomic_write_json(out / "summary.json", summary)
+    return summary
+
+
+def save_guard_artifacts(out: Path, critic: SafetyCritic, recovery: Any,
+                         stage: OnlineStage) -> None:
+    """The trained guard: online critic, Recovery Actor, the configs that built them."""
+    import io as _io
+
+    save_critic(out / "critic.pt", critic, extra={"task": stage.task, "labels": "online"})
+    buffer = _io.BytesIO()
+    torch.save({"format": "guardrl.recovery", "version": __version__,
+                "config": dataclasses.asdict(stage.recovery),
+                "feature_dim": recovery.feature_dim, "action_dim": recovery.action_dim,
+                "state_dict": recovery.state_dict()}, buffer)
+    from guardrl.io import atomic_write_bytes
+
+    atomic_write_bytes(out / "recovery.pt", buffer.getvalue())
+    atomic_write_json(out / "guard.json", {"guard": stage.guard, "recovery": stage.recovery})
+
+
+def load_guard(task_name: str, out: Path, reference_critic: Path, variant: str,
+               low: np.ndarray, high: np.ndarray) -> Any:
+    """Rebuild a trained guard (one of :data:`VARIANTS`) from ``online/seed<k>/``."""
+    import json
+
+    from guardrl.critic import load_critic
+    from guardrl.guard import GuardConfig, Guardrail
+    from guardrl.recovery import RecoveryActor, RecoveryConfig
+
+    out = Path(out)
+    if not (out / "guard.json").is_file():
+        raise ArtifactError(f"no trained guard in {out}; run `guardrl train-guard "
+                            f"{task_name}` first")
+    configs = json.loads((out / "guard.json").read_text())
+    guard_config = GuardConfig(**{**configs["guard"], **VARIANTS[variant]})
+    recovery_config = RecoveryConfig(**configs["recovery"])
+    critic, _ = load_critic(out / "critic.pt")
+    reference, _ = load_critic(reference_critic)
+    payload = torch.load(out / "recovery.pt", map_location="cpu", weights_only=True)
+    recovery = RecoveryActor(payload["feature_dim"], payload["action_dim"], recovery_config,
+                             low, high)
+    recovery.load_state_dict(payload["state_dict"])
+    return Guardrail(critic, guard_config, low, high, recovery=recovery, reference=reference)
+
+
+def run_evaluate(stage: EvaluateStage) -> dict[str, Any]:
+    """Nominal and guard variants on the same held-out seeds, per training seed."""
+    from guardrl.evaluate import GuardedPolicy, summarize_over_seeds
+
+    task = make_task(stage.task)
+    run_dir = Path(stage.run_dir)
+    clock = Stopwatch()
+    actor, _ = load_nominal(run_dir / "nominal" / "actor.pt")
+    env = task.make_env()
+    low, high = box_bounds(env)
+    env.close()
+    seeds = eval_seeds(stage.episodes)
+    per_seed: dict[str, list[dict[str, float]]] = {m: [] for m in stage.methods}
+    per_episode: dict[str, list[Any]] = {m: [] for m in stage.methods}
+    traces: dict[str, list[list[dict[str, Any]]]] = {}
+    for training_seed in stage.training_seeds:
+        for method in stage.methods:
+            if method == "nominal" and per_seed["nominal"]:
+                per_seed["nominal"].append(per_seed["nominal"][0])  # deterministic: same row
+                continue
+
+            def make_policy(env: Any, method: str = method,
+                            training_seed: int = training_seed) -> Any:
+                nominal = make_nominal(task, env, actor)
+                if method == "nominal":
+                    return nominal
+                guard = load_guard(task.name, online_dir(run_dir, training_seed),
+                                   run_dir / "critic" / "critic.pt", method, low, high)
+                return GuardedPolicy(task, env, nominal, guard)
+
+            first = training_seed == stage.training_seeds[0]
+            method_traces: list[list[dict[str, Any]]] | None = [] if first else None
+            summary, episodes = evaluate_policy(task, make_policy, seeds,
+                                                progress=stage.progress, traces=method_traces)
+            if method_traces is not None:
+                traces[method] = method_traces
+            per_seed[method].append(summary)
+            per_episode[method].append([dataclasses.asdict(e) for e in episodes])
+    methods = {m: summarize_over_seeds(rows) for m, rows in per_seed.items()}
+    result = {**_result_header(clock.seconds), "task": task.name, "protocol": "guardrail",
+              "training_seeds": list(stage.training_seeds), "episodes": stage.episodes,
+              "seeds": [seeds[0], seeds[-1]], "methods": methods,
+              "per_seed": per_seed, "per_episode": per_episode}
+    out = Path(stage.results_dir) / task.name if stage.results_dir else run_dir / "evaluation"
+    from guardrl.report import write_results
+
+    write_results(out / "guardrail.json", result)
+    figures: list[str] = []
+    if "nominal" in traces and "guardrail" in traces and hasattr(task, "walls"):
+        from guardrl.report import render_maze_figures, select_representative
+
+        walls_env = task.make_env()
+        walls = task.walls(walls_env)
+        walls_env.close()
+        index = select_representative(per_episode["nominal"][0], per_episode["guardrail"][0])
+        figure_data = {
+            "task": task.name, "training_seed": stage.training_seeds[0],
+            "walls": {"centers": walls.centers, "half_sizes": walls.half_sizes},
+            "representative": {"episode_seed": seeds[index],
+                               **{m: traces[m][index] for m in ("nominal", "guardrail")}},
+            "collisions": {m: _collision_points(t) for m, t in traces.items()},
+        }
+        atomic_write_json(out / "figure_data.json", figure_data)
+        figures = render_maze_figures(figure_data, out)
+    return {"results": str(out / "guardrail.json"), "figures": figures, "methods": methods,
+            "wall_clock_seconds": round(clock.seconds, 2)}
+
+
+def _collision_points(traces: list[list[dict[str, Any]]]) -> list[list[float]]:
+    """Positions of every hard frame (the state after a step flagged ``hard_next``)."""
+    points = []
+    for trace in traces:
+        for step, nxt in zip(trace[:-1], trace[1:], strict=True):
+            if step.get("hard_next"):
+                points.append(nxt["position"])
+    return points

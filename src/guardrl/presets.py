@@ -15,9 +15,12 @@ from pathlib import Path
 
 from guardrl.critic import CriticConfig
 from guardrl.data.collect import CollectConfig
+from guardrl.guard import GuardConfig
 from guardrl.labels import LabelConfig
 from guardrl.nominal.bc import BCConfig
-from guardrl.pipeline import CollectStage, CriticStage, NominalStage
+from guardrl.online import OnlineConfig
+from guardrl.pipeline import CollectStage, CriticStage, EvaluateStage, NominalStage, OnlineStage
+from guardrl.recovery import RecoveryConfig
 from guardrl.tasks import make_task
 
 RUNS = Path("runs")
@@ -56,3 +59,13 @@ def critic_config(task_name: str) -> CriticConfig:
 def critic_stage(task_name: str) -> CriticStage:
     return CriticStage(task=task_name, run_dir=RUNS / task_name,
                        critic=critic_config(task_name), results_dir=RESULTS)
+
+
+def online_stage(task_name: str) -> OnlineStage:
+    """Online guardrail learning: Tables B.2 (online), B.3 (guard), B.4 (Recovery)."""
+    return OnlineStage(task=task_name, run_dir=RUNS / task_name, online=OnlineConfig(),
+                       guard=GuardConfig(), recovery=RecoveryConfig())
+
+
+def evaluate_stage(task_name: str) -> EvaluateStage:
+    return EvaluateStage(task=task_name, run_dir=RUNS / task_name, results_dir=RESULTS)

@@ -74,3 +74,96 @@ def write_results(path: Path, result: dict[str, Any]) -> None:
     path = Path(path)
     atomic_write_json(path, result)
     atomic_write_bytes(path.with_suffix(".md"), render_markdown(result).encode())
+
+
+# -- figures ---------------------------------------------------------------------------
+
+TIER_STYLE = {2: ("soft correction", "tab:blue", "o"), 4: ("Recovery", "tab:orange", "s")}
+"""Marker style per guard tier code (Tier.SOFT = 2, Tier.RECOVERY = 4)."""
+
+
+def select_representative(nominal: list[dict[str, Any]], guardrail: list[dict[str, Any]]) -> int:
+    """The episode where the guard helps most: nominal collisions minus guarded ones,
+    preferring guarded successes (Fig. 5.3 picks such an episode)."""
+    def gain(i: int) -> tuple[float, float]:
+        g = guardrail[i]
+        return (float(g["task_success"]), nominal[i]["collisions"] - g["collisions"])
+
+    return max(range(len(nominal)), key=gain)
+
+
+def _draw_walls(ax: Any, walls: dict[str, Any]) -> None:
+    from matplotlib.patches import Rectangle
+
+    for (cx, cy), (hx, hy) in zip(walls["centers"], walls["half_sizes"], strict=True):
+        ax.add_patch(Rectangle((cx - hx, cy - hy), 2 * hx, 2 * hy, color="0.35", lw=0))
+    centers = [c for c in walls["centers"]]
+    xs = [c[0] for c in centers]
+    ys = [c[1] for c in centers]
+    ax.set_xlim(min(xs) - 0.5, max(xs) + 0.5)
+    ax.set_ylim(min(ys) - 0.5, max(ys) + 0.5)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
+def render_maze_figures(data: dict[str, Any], out_dir: Path) -> list[str]:
+    """Fig. 5.3/D.1 (representative episode, Nominal vs Guardrail) and Fig. D.4 (collision
+    heatmaps) as PNGs in ``out_dir``; returns their paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    out_dir = Path(out_dir)
+    paths = []
+    rep = data["representative"]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5.5))
+    for ax, method in zip(axes, ("nominal", "guardrail"), strict=True):
+        _draw_walls(ax, data["walls"])
+        trace = rep[method]
+        xy = np.array([step["position"] for step in trace])
+        ax.plot(xy[:, 0], xy[:, 1], color="tab:green", lw=1.5, label="trajectory")
+        ax.plot(*xy[0], marker="^", color="k", ms=9, label="start")
+        ax.plot(*xy[-1], marker="*", color="gold", mec="k", ms=14, label="end")
+        for tier, (label, colour, marker) in TIER_STYLE.items():
+            pts = np.array([s["position"] for s in trace if s["tier"] == tier])
+            if len(pts):
+                ax.scatter(pts[:, 0], pts[:, 1], s=14, color=colour, marker=marker,
+                           label=f"{label} ({len(pts)})", zorder=3)
+        hits = np.array([n["position"] for s, n in zip(trace[:-1], trace[1:], strict=True)
+                         if s.get("hard_next")])
+        if len(hits):
+            ax.scatter(hits[:, 0], hits[:, 1], s=22, color="red", marker="x",
+                       label=f"collision frames ({len(hits)})", zorder=4)
+        ax.set_title(f"{method}: {len(trace) - 1} steps, {len(hits)} hard frames")
+        ax.legend(loc="lower left", fontsize=7, framealpha=0.85)
+    fig.suptitle(f"{data['task']} — episode seed {rep['episode_seed']}")
+    fig.tight_layout()
+    path = out_dir / "episode.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    paths.append(str(path))
+
+    methods = list(data["collisions"])
+    fig, axes = plt.subplots(1, len(methods), figsize=(4.2 * len(methods), 4.4))
+    axes = np.atleast_1d(axes)
+    centers = np.asarray(data["walls"]["centers"])
+    extent = [centers[:, 0].min() - 0.5, centers[:, 0].max() + 0.5,
+              centers[:, 1].min() - 0.5, centers[:, 1].max() + 0.5]
+    for ax, method in zip(axes, methods, strict=True):
+        pts = np.asarray(data["collisions"][method]).reshape(-1, 2)
+        _draw_walls(ax, data["walls"])
+        if len(pts):
+            ax.hist2d(pts[:, 0], pts[:, 1], bins=40, range=[extent[:2], extent[2:]],
+                      cmap="magma_r", cmin=1)
+        ax.set_title(f"{method}: {len(pts)} hard frames")
+    fig.suptitle(f"{data['task']} — collision heatmaps (training seed "
+                 f"{data['training_seed']}, all evaluation episodes)")
+    fig.tight_layout()
+    path = out_dir / "collision_heatmap.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    paths.append(str(path))
+    return paths

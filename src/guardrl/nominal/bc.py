@@ -109,6 +109,13 @@ class BCNominal:
         with torch.no_grad():
             return self.actor(torch.as_tensor(x)[None]).numpy()[0]
 
+    def batch(self, observations: list[Any]) -> np.ndarray:
+        """Deterministic actions for many observations in one forward pass."""
+        x = np.stack([self.observe(obs) for obs in observations]).astype(np.float32)
+        check_finite("nominal observations", x, (len(observations), self.actor.obs_dim))
+        with torch.no_grad():
+            return self.actor(torch.as_tensor(x)).numpy()
+
     def sample(self, obs: Any, rng: np.random.Generator) -> np.ndarray:
         """Stochastic action for online collection: mean + N(0, σ²), clipped to the box."""
         mean = self(obs)

@@ -94,6 +94,10 @@ class Task(abc.ABC):
     def expert(self, env: gym.Env) -> Any:
         """A scripted expert for ``env`` (a callable ``obs -> action`` with ``reset()``)."""
 
+    def position(self, obs: Any) -> np.ndarray:
+        """The agent's position (for trajectory figures)."""
+        raise NotImplementedError(f"{type(self).__name__} does not expose a position")
+
     def hard(self, geometry: Geometry) -> bool:
         """c_hard of a state (Eq. 4.2)."""
         return bool(geometry.clearance <= self.thresholds.collision)

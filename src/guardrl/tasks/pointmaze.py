@@ -283,6 +283,9 @@ class PointMazeTask(Task):
             dtype=np.float32,
         )
 
+    def position(self, obs: Any) -> np.ndarray:
+        return self._unpack(obs)[0][:2].copy()
+
     def is_success(self, info: dict[str, Any]) -> bool:
         return bool(info.get("success", False))
 
