@@ -25,3 +25,33 @@ def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
                                        eval_episodes=0,
                                        bc=replace(nom.bc, demo_episodes=3, epochs=2)))
     return run_dir
+
+
+@pytest.fixture(scope="session")
+def tiny_guard_run(tiny_run: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``tiny_run`` plus a tiny offline critic and a 300-step online guard (seed 0)."""
+    import shutil
+
+    from guardrl import pipeline, presets
+
+    run_dir = tmp_path_factory.mktemp("guard_run")
+    for part in ("dataset", "nominal"):
+        shutil.copytree(tiny_run / part, run_dir / part)
+    cri = presets.critic_stage("pointmaze-medium")
+    pipeline.run_train_critic(replace(cri, run_dir=run_dir, progress=False, results_dir=None,
+                                      shuffled_control=False,
+                                      critic=replace(cri.critic, steps=50, hidden_dim=32)))
+    pipeline.run_train_guard(tiny_online_stage(run_dir, total_steps=300))
+    return run_dir
+
+
+def tiny_online_stage(run_dir: Path, total_steps: int, seed: int = 0) -> object:
+    from guardrl import presets
+
+    st = presets.online_stage("pointmaze-medium")
+    return replace(st, run_dir=run_dir, progress=False,
+                   online=replace(st.online, total_steps=total_steps, update_after=100,
+                                  batch_size=32, recovery_pretrain=5, checkpoint_every=100,
+                                  seed=seed),
+                   guard=replace(st.guard, candidates=16),
+                   recovery=replace(st.recovery, hidden_dim=16))

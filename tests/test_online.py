@@ -1,0 +1,106 @@
+"""Online guardrail learning and evaluation on the real PointMaze at tiny budgets:
+artifacts, resumption after an interruption, frozen nominal, variants as switches."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from guardrl import pipeline, presets
+from guardrl.cli import main
+from guardrl.guard import Tier
+from guardrl.nominal.bc import load_nominal
+from guardrl.online import OnlineLearner
+from tests.conftest import tiny_online_stage
+
+
+def test_online_run_writes_the_guard_artifacts(tiny_guard_run: Path) -> None:
+    out = tiny_guard_run / "online" / "seed0"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["steps"] == 300
+    assert summary["updates"] == (300 - 100) // 5 + 1
+    for name in ("checkpoint.pt", "critic.pt", "recovery.pt", "guard.json", "config.json",
+                 "command.txt", "metrics.csv"):
+        assert (out / name).is_file(), name
+
+
+def test_interrupted_online_run_resumes_from_its_checkpoint(
+        tiny_guard_run: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    stage = tiny_online_stage(tiny_guard_run, total_steps=700, seed=1)
+    calls = {"n": 0}
+    real = OnlineLearner.run_episode
+
+    def interrupted(self, on_step):  # type: ignore[no-untyped-def]
+        def step() -> None:
+            on_step()
+            calls["n"] += 1
+            if calls["n"] == 450:
+                raise KeyboardInterrupt
+
+        return real(self, step)
+
+    monkeypatch.setattr(OnlineLearner, "run_episode", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.run_train_guard(stage)  # type: ignore[arg-type]
+    checkpoint = tiny_guard_run / "online" / "seed1" / "checkpoint.pt"
+    saved = torch.load(checkpoint, weights_only=True)["counters"]["step"]
+    assert 100 <= saved < 450
+    monkeypatch.setattr(OnlineLearner, "run_episode", real)
+    summary = pipeline.run_train_guard(stage)  # type: ignore[arg-type]
+    assert summary["steps"] == 700
+    history = torch.load(checkpoint, weights_only=True)["history"]
+    assert history[0]["step"] <= saved < history[-1]["step"] == 700
+    assert any(h["step"] == saved for h in history)  # the history before the kill is kept
+
+
+def test_nominal_is_never_updated(tiny_guard_run: Path) -> None:
+    before, _ = load_nominal(tiny_guard_run / "nominal" / "actor.pt")
+    pipeline.run_train_guard(tiny_online_stage(tiny_guard_run, total_steps=150, seed=2))
+    after, _ = load_nominal(tiny_guard_run / "nominal" / "actor.pt")
+    for a, b in zip(before.state_dict().values(), after.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_evaluate_rows_share_seeds_and_variants_are_switches(tiny_guard_run: Path,
+                                                             tmp_path: Path) -> None:
+    stage = replace(presets.evaluate_stage("pointmaze-medium"), run_dir=tiny_guard_run,
+                    training_seeds=(0,), episodes=2, results_dir=tmp_path, progress=False)
+    summary = pipeline.run_evaluate(stage)
+    result = json.loads(Path(summary["results"]).read_text())
+    assert set(result["methods"]) == {"nominal", "guardrail", "soft_only", "recovery_only"}
+    seeds = {m: [e["seed"] for e in eps[0]] for m, eps in result["per_episode"].items()}
+    assert len({tuple(s) for s in seeds.values()}) == 1
+    assert all(e["recovery_steps"] == 0 for e in result["per_episode"]["soft_only"][0])
+    assert all(e["soft_accepted"] == 0 for e in result["per_episode"]["recovery_only"][0])
+    for figure in summary["figures"]:
+        assert Path(figure).stat().st_size > 10_000
+    guard = pipeline.load_guard("pointmaze-medium", tiny_guard_run / "online" / "seed0",
+                                tiny_guard_run / "critic" / "critic.pt", "soft_only",
+                                np.array([-1.0, -1.0]), np.array([1.0, 1.0]))
+    assert guard.config.recovery is False and guard.config.soft_correction is True
+    _, decision = guard.decide(np.zeros(7, dtype=np.float32), np.zeros(2, dtype=np.float32),
+                               1.0, -1.0)
+    assert decision.tier == Tier.GATED
+
+
+def test_cli_train_guard_and_evaluate_help(capsys: pytest.CaptureFixture[str]) -> None:
+    for command in ("train-guard", "evaluate"):
+        with pytest.raises(SystemExit) as info:
+            main([command, "pointmaze-medium", "--help"])
+        assert info.value.code == 0
+    out = capsys.readouterr().out
+    assert "--online.total-steps" in out and "--guard.trust-radius" in out
+    assert "--training-seeds" in out
+
+
+def test_missing_guard_gives_a_clear_error(tmp_path: Path) -> None:
+    from guardrl.errors import ArtifactError
+
+    with pytest.raises(ArtifactError, match="no trained guard"):
+        pipeline.load_guard("pointmaze-medium", tmp_path, tmp_path / "c.pt", "guardrail",
+                            np.array([-1.0, -1.0]), np.array([1.0, 1.0]))
