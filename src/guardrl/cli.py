@@ -7,6 +7,8 @@
     guardrl train-critic TASK [--flags]   offline dual-head safety critic + quality report
     guardrl train-guard TASK [--flags]    online guardrail learning (resumable)
     guardrl evaluate TASK [--flags]       Nominal vs Full / Soft-only / Recovery-only
+    guardrl bench-latency TASK            per-decision time of the guard (median, p99)
+    guardrl reproduce TASK                every stage, data to figures, resumable
     guardrl demo                          the whole pipeline at a tiny budget
 
 Each stage starts from the task's preset (:mod:`guardrl.presets`); any config field can
@@ -42,6 +44,8 @@ def _stages() -> dict[str, tuple[Callable[[str], Any], Callable[[Any], dict[str,
                         "Online guardrail learning (critic + Recovery Actor), resumable."),
         "evaluate": (presets.evaluate_stage, pipeline.run_evaluate,
                      "Evaluate Nominal and the guard variants on identical held-out seeds."),
+        "bench-latency": (presets.latency_stage, pipeline.run_bench_latency,
+                          "Per-decision wall time of a trained guard, per tier, one thread."),
     }
 
 
@@ -77,6 +81,26 @@ def _evaluate_nominal(task: str, args: list[str]) -> None:
         return evaluate_nominal(task, path, episodes, results_dir)
 
     _print(tyro.cli(command, args=args, prog=f"guardrl evaluate-nominal {task}"))
+
+
+def _reproduce(task: str, args: list[str]) -> None:
+    import tyro
+
+    from guardrl import pipeline
+    from guardrl.presets import RESULTS, RUNS
+
+    default = pipeline.ReproduceStage(task=task, run_dir=RUNS / task, results_dir=RESULTS)
+    stage = tyro.cli(pipeline.ReproduceStage, default=default, args=args,
+                     prog=f"guardrl reproduce {task}", description=pipeline.ReproduceStage.__doc__)
+    minutes = pipeline.expected_seconds(stage) / 60
+    print(f"guardrl reproduce {task}: expected wall time about {minutes:.0f} min on 2 cores "
+          f"(stages already done in {stage.run_dir} are skipped; rerun to resume)")
+    summary = pipeline.run_reproduce(stage, say=print)
+    from guardrl.report import methods_table
+
+    print("\n" + methods_table(summary))
+    print(f"\nresults: {summary['results']}; figures: {', '.join(summary['figures'])}")
+    print(f"stage wall times (s): {summary['stage_seconds']}")
 
 
 def _demo() -> None:
@@ -130,8 +154,8 @@ def main(argv: list[str] | None = None) -> int:
             _demo()
             return 0
         stages = _stages()
-        if command not in (*stages, "evaluate-nominal"):
-            known = ", ".join(["tasks", "demo", *stages, "evaluate-nominal"])
+        if command not in (*stages, "evaluate-nominal", "reproduce"):
+            known = ", ".join(["tasks", "demo", *stages, "evaluate-nominal", "reproduce"])
             print(f"guardrl: unknown command {command!r}; commands: {known}", file=sys.stderr)
             return 2
         if not rest or rest[0].startswith("-"):
@@ -144,6 +168,9 @@ def main(argv: list[str] | None = None) -> int:
         make_task(task)  # unknown task: a clear error before any work
         if command == "evaluate-nominal":
             _evaluate_nominal(task, flags)
+            return 0
+        if command == "reproduce":
+            _reproduce(task, flags)
             return 0
         config = _parse_stage(command, task, flags)
         _print(stages[command][1](config))

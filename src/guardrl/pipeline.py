@@ -17,6 +17,7 @@ Results that the README quotes go to ``results/<task>/<protocol>.json`` + ``.md`
 from __future__ import annotations
 
 import dataclasses
+import json
 import subprocess
 import sys
 from dataclasses import dataclass, field
@@ -557,3 +558,153 @@ def _collision_points(traces: list[list[dict[str, Any]]]) -> list[list[float]]:
             if step.get("hard_next"):
                 points.append(nxt["position"])
     return points
+
+
+@dataclass(frozen=True)
+class LatencyStage:
+    """``guardrl bench-latency TASK``: per-decision wall time of a trained guard."""
+
+    task: str
+    """Task name."""
+    run_dir: Path
+    """Run folder with a trained guard in ``online/seed<training_seed>/``."""
+    training_seed: int = 0
+    """Which trained guard to time."""
+    states: int = 3000
+    """Recorded dataset states (with their nominal actions) to decide on."""
+    results_dir: Path | None = None
+    """Where to write ``<task>/latency.json`` + ``.md``."""
+
+
+def run_bench_latency(stage: LatencyStage) -> dict[str, Any]:
+    """Time ``Guardrail.decide`` per tier on real recorded states, on one thread."""
+    import os
+
+    from threadpoolctl import threadpool_limits
+
+    from guardrl.data.dataset import load_episodes
+    from guardrl.guard import time_decisions
+
+    torch.set_num_threads(1)
+    task = make_task(stage.task)
+    run_dir = Path(stage.run_dir)
+    env = task.make_env()
+    low, high = box_bounds(env)
+    actor, _ = load_nominal(run_dir / "nominal" / "actor.pt")
+    episodes, _ = load_episodes(run_dir / "dataset")
+    nominal = make_nominal(task, env, actor)
+    rng = np.random.default_rng(0)
+    picked = [episodes[i] for i in rng.permutation(len(episodes))]
+    features, actions, clearance, approach = [], [], [], []
+    for episode, acts in zip(picked, nominal_actions(nominal, picked), strict=True):
+        features.append(episode.safety["features"])
+        actions.append(acts)
+        clearance.append(episode.safety["clearance"])
+        approach.append(episode.safety["approach_speed"])
+        if sum(len(f) for f in features) >= stage.states:
+            break
+    env.close()
+    n = stage.states
+    feats, acts, clear, appr = (np.concatenate(x)[:n] for x in
+                                (features, actions, clearance, approach))
+    guard = load_guard(task.name, online_dir(run_dir, stage.training_seed),
+                       run_dir / "critic" / "critic.pt", "guardrail", low, high)
+    with threadpool_limits(limits=1):
+        timing = time_decisions(guard, feats, acts, clear, appr, reset_each=True)
+    result = {**_result_header(0.0), "task": task.name, "protocol": "latency",
+              "threads": {"torch": torch.get_num_threads(),
+                          "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS"),
+                          "blas": "limited to 1 thread (threadpoolctl)"},
+              "guard": {k: getattr(guard.config, k) for k in ("candidates", "refine",
+                                                             "projection_steps")},
+              "states": n, "per_tier_us": timing}
+    if stage.results_dir is not None:
+        from guardrl.report import write_results
+
+        write_results(Path(stage.results_dir) / task.name / "latency.json", result)
+    return result
+
+
+@dataclass(frozen=True)
+class ReproduceStage:
+    """``guardrl reproduce TASK``: every stage from data collection to figures, resumable.
+
+    Stages whose artifacts already exist are skipped; an interrupted online run resumes
+    from its checkpoint. Budgets default to the presets (the thesis's values).
+    """
+
+    task: str
+    """Task name."""
+    run_dir: Path
+    """Run folder for every stage's artifacts."""
+    training_seeds: tuple[int, ...] = (0, 1, 2)
+    """Online-training seeds."""
+    online_steps: int = 100_000
+    """Online interaction steps per training seed (Table B.2: 100,000)."""
+    episodes: int = 100
+    """Held-out evaluation episodes per training seed."""
+    results_dir: Path = Path("results")
+    """Where the results JSON, tables and figures go."""
+    progress: bool = True
+    """Show progress bars."""
+
+
+ONLINE_STEPS_PER_SECOND = 55.0
+"""Measured online-learning throughput on the 2-core reference machine (PointMaze)."""
+
+
+def expected_seconds(stage: ReproduceStage) -> float:
+    """A rough wall-time estimate from throughputs measured on the reference machine."""
+    online = len(stage.training_seeds) * stage.online_steps / ONLINE_STEPS_PER_SECOND
+    evaluation = 4 * len(stage.training_seeds) * stage.episodes * 0.15
+    return 40 + 40 + 450 + online + evaluation
+
+
+def run_reproduce(stage: ReproduceStage, say: Any = None) -> dict[str, Any]:
+    """Run (or resume) the whole pipeline for ``stage.task``; ``say`` prints progress."""
+    from guardrl import presets
+
+    say = say or (lambda _msg: None)
+    run_dir, task = Path(stage.run_dir), stage.task
+    clock = Stopwatch()
+    timings: dict[str, float] = {}
+
+    def timed(name: str, fn: Any, arg: Any) -> Any:
+        start = Stopwatch()
+        say(f"[{clock.seconds / 60:5.1f} min] {name} ...")
+        out = fn(arg)
+        timings[name] = round(start.seconds, 1)
+        return out
+
+    if not (run_dir / "dataset" / "guardrl.json").is_file():
+        timed("collect", run_collect,
+              dataclasses.replace(presets.collect_stage(task), run_dir=run_dir,
+                                  progress=stage.progress))
+    if not (run_dir / "nominal" / "actor.pt").is_file():
+        timed("train-nominal", run_train_nominal,
+              dataclasses.replace(presets.nominal_stage(task), run_dir=run_dir,
+                                  results_dir=stage.results_dir, progress=stage.progress))
+    if not (run_dir / "critic" / "critic.pt").is_file():
+        timed("train-critic", run_train_critic,
+              dataclasses.replace(presets.critic_stage(task), run_dir=run_dir,
+                                  results_dir=stage.results_dir, progress=stage.progress))
+    base = presets.online_stage(task)
+    for seed in stage.training_seeds:
+        summary_path = online_dir(run_dir, seed) / "summary.json"
+        if summary_path.is_file() and json.loads(summary_path.read_text())["steps"] >= \
+                stage.online_steps:
+            continue
+        timed(f"train-guard seed {seed}", run_train_guard, dataclasses.replace(
+            base, run_dir=run_dir, progress=stage.progress,
+            online=dataclasses.replace(base.online, total_steps=stage.online_steps, seed=seed)))
+    evaluation = timed("evaluate", run_evaluate, dataclasses.replace(
+        presets.evaluate_stage(task), run_dir=run_dir, training_seeds=stage.training_seeds,
+        episodes=stage.episodes, results_dir=stage.results_dir, progress=stage.progress))
+    timed("bench-latency", run_bench_latency, dataclasses.replace(
+        presets.latency_stage(task), run_dir=run_dir, training_seed=stage.training_seeds[0],
+        results_dir=stage.results_dir))
+    summary = {"task": task, "stage_seconds": timings,
+               "wall_clock_seconds": round(clock.seconds, 1), **evaluation}
+    atomic_write_json(Path(stage.results_dir) / task / "reproduce.json",
+                      {**_result_header(clock.seconds), **summary})
+    return summary

@@ -19,7 +19,14 @@ from guardrl.guard import GuardConfig
 from guardrl.labels import LabelConfig
 from guardrl.nominal.bc import BCConfig
 from guardrl.online import OnlineConfig
-from guardrl.pipeline import CollectStage, CriticStage, EvaluateStage, NominalStage, OnlineStage
+from guardrl.pipeline import (
+    CollectStage,
+    CriticStage,
+    EvaluateStage,
+    LatencyStage,
+    NominalStage,
+    OnlineStage,
+)
 from guardrl.recovery import RecoveryConfig
 from guardrl.tasks import make_task
 
@@ -69,3 +76,7 @@ def online_stage(task_name: str) -> OnlineStage:
 
 def evaluate_stage(task_name: str) -> EvaluateStage:
     return EvaluateStage(task=task_name, run_dir=RUNS / task_name, results_dir=RESULTS)
+
+
+def latency_stage(task_name: str) -> LatencyStage:
+    return LatencyStage(task=task_name, run_dir=RUNS / task_name, results_dir=RESULTS)

@@ -56,6 +56,13 @@ def render_markdown(result: dict[str, Any]) -> str:
     title = f"# {result.get('task', '?')} — {result.get('protocol', '?')}"
     if "methods" in result:
         body = methods_table(result)
+    elif "per_tier_us" in result:
+        rows = ["| Tier | decisions | median µs | p99 µs | mean µs |", "|---|---|---|---|---|"]
+        for tier, t in result["per_tier_us"].items():
+            rows.append(f"| {tier} | {int(t['count'])} | {t['median_us']:.1f} | "
+                        f"{t['p99_us']:.1f} | {t['mean_us']:.1f} |")
+        body = "\n".join(rows) + (f"\n\nThreads: {result.get('threads')}; "
+                                  f"guard {result.get('guard')}.")
     elif "quality" in result:
         body = quality_table(result) + (
             f"\n\nE_K: a hard frame among s_t … s_t+K, K = {result.get('event_horizon')}; "
