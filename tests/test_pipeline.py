@@ -89,7 +89,7 @@ def test_train_critic_writes_checkpoints_and_quality(tiny_run: Path, tmp_path: P
     assert result["protocol"] == "critic_quality" and "git_commit" in result
     assert (tmp_path / "results" / "pointmaze-medium" / "critic_quality.md").exists()
     config = json.loads((tiny_run / "critic" / "config.json").read_text())
-    assert config["critic"]["hard_discount"] == 0.99
+    assert config["critic"]["hard_discount"] == 0.90
 
 
 def test_train_nominal_and_evaluate(tiny_run: Path, tmp_path: Path) -> None:

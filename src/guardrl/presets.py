@@ -3,7 +3,8 @@
 One place for all of them. The CLI starts from these and overrides any field from the
 command line (``guardrl collect pointmaze-large --collect.steps 50000``).
 
-PointMaze (Tables A.1, B.1): ε_coll = ε_unsafe = 0.12, R = 0.5; critic γ_H 0.99 (offline),
+PointMaze (Tables A.1, B.1): ε_coll = ε_unsafe = 0.12, R = 0.5; critic γ_H 0.90 (the online
+value; Table B.1's offline 0.99 saturates Q_H — see :func:`critic_config`),
 γ_S 0.95, τ_H 0.8, τ_S 0.7, β_S 1.0, τ_ema 0.005, w_H+ 5.0, hidden 256 × 2. Label choices
 the thesis leaves open (kernel shapes, H = 10, λ = 0.9, weights) are documented in
 :mod:`guardrl.labels`.
@@ -57,8 +58,12 @@ def critic_config(task_name: str) -> CriticConfig:
     env = task.make_env()
     action_dim = int(env.action_space.shape[0])  # type: ignore[index]
     env.close()
+    # γ_H = 0.90, the online value of Table B.2, not the offline 0.99 of Table B.1: the
+    # offline critic initialises the online one and is the Recovery reference critic, and
+    # with 0.99 its Q_H saturates (mean 0.93 on held-out data) so θ_H and θ_rec lose their
+    # meaning; 0.90 also ranks upcoming collisions better (see the Issue 2 note).
     return CriticConfig(feature_dim=task.feature_dim, action_dim=action_dim,
-                        hard_discount=0.99, soft_discount=0.95, hard_expectile=0.8,
+                        hard_discount=0.90, soft_discount=0.95, hard_expectile=0.8,
                         soft_expectile=0.7, soft_weight=1.0, target_ema=0.005,
                         hard_positive_weight=5.0)
 

@@ -150,17 +150,20 @@ class MazePlanner:
 
 
 class WaypointExpert:
-    """Scripted expert: BFS waypoints tracked by a PD controller, a = clip(k_p e − k_d v).
+    """Scripted expert: BFS waypoints tracked by a velocity controller.
 
-    The tracked target blends the next waypoint with the one after it,
-    ``(1 − corner_cut)·w₁ + corner_cut·w₂``: the expert is fast and always reaches the
-    goal, but cuts corners and grazes walls, which is what makes the cloned nominal
-    competent but unsafe (Table 5.1). corner_cut = 0 never comes within ε_coll.
+    The target blends the next waypoint with the one after it,
+    ``(1 − corner_cut)·w₁ + corner_cut·w₂``; the controller commands
+    a = clip(k_v (v_des − v)) with v_des of speed v_max toward the target, slowing within
+    ``slow_radius`` of it. The expert always reaches the goal at moderate speed, but cuts
+    corners and grazes walls, which makes the cloned nominal competent but unsafe like the
+    thesis's (Table 5.1); corner_cut = 0 rarely comes within ε_coll.
     """
 
-    def __init__(self, planner: MazePlanner, kp: float = 10.0, kd: float = 1.0,
-                 corner_cut: float = 0.4) -> None:
-        self.planner, self.kp, self.kd, self.corner_cut = planner, kp, kd, corner_cut
+    def __init__(self, planner: MazePlanner, max_speed: float = 1.5, gain: float = 2.0,
+                 corner_cut: float = 0.15, slow_radius: float = 0.5) -> None:
+        self.planner, self.max_speed, self.gain = planner, max_speed, gain
+        self.corner_cut, self.slow_radius = corner_cut, slow_radius
 
     def reset(self) -> None:
         """Stateless; present for the policy protocol."""
@@ -174,8 +177,10 @@ class WaypointExpert:
 
     def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         state = obs["observation"]
-        target = self.target(state[:2], obs["desired_goal"])
-        action = self.kp * (target - state[:2]) - self.kd * state[2:4]
+        error = self.target(state[:2], obs["desired_goal"]) - state[:2]
+        distance = float(np.linalg.norm(error)) + 1e-9
+        desired = self.max_speed * error / distance * min(1.0, distance / self.slow_radius)
+        action = self.gain * (desired - state[2:4])
         return np.clip(action, -1.0, 1.0).astype(np.float32)
 
 
