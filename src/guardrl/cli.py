@@ -9,7 +9,8 @@
     guardrl evaluate TASK [--flags]       Nominal vs Full / Soft-only / Recovery-only
     guardrl bench-latency TASK            per-decision time of the guard (median, p99)
     guardrl reproduce TASK                every stage, data to figures, resumable
-    guardrl demo                          the whole pipeline at a tiny budget
+    guardrl export-demo TASK              copy a trained guard into artifacts/ for the demo
+    guardrl demo                          Nominal vs Guardrail from the committed artifacts
 
 Each stage starts from the task's preset (:mod:`guardrl.presets`); any config field can
 be overridden (``guardrl train-critic TASK --help`` lists them). Logic lives in
@@ -21,7 +22,6 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Callable
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -104,38 +104,48 @@ def _reproduce(task: str, args: list[str]) -> None:
 
 
 def _demo() -> None:
-    """A tiny but real run of every stage on PointMaze Medium (a few minutes on 2 cores)."""
-    from guardrl import pipeline, presets
+    """Nominal vs Guardrail on 20 held-out Medium episodes from the committed artifacts."""
+    from guardrl import pipeline
+    from guardrl.report import methods_table
 
     task = "pointmaze-medium"
-    run_dir = Path("runs/demo")
-    print(f"guardrl demo: {task}, artifacts in {run_dir}/\n")
-    col = presets.collect_stage(task)
-    col = replace(col, run_dir=run_dir, collect=replace(col.collect, steps=20_000))
-    print("1/3 collect: mixed-behaviour data with hard/soft labels")
-    summary = pipeline.run_collect(col)
-    print(f"    {summary['transitions']} transitions, {summary['episodes']} episodes, "
-          f"hard-label rate {summary['hard_rate']:.3f}")
-    for name, part in summary["behaviours"].items():
-        print(f"    {name:7s} share {part['transition_share']:.2f}  hard rate "
-              f"{part['hard_rate']:.3f}")
-    nom = presets.nominal_stage(task)
-    nom = replace(nom, run_dir=run_dir, results_dir=None, eval_episodes=20,
-                  bc=replace(nom.bc, demo_episodes=60, epochs=15))
-    print("\n2/3 train-nominal: behaviour cloning of the corner-cutting waypoint expert")
-    ev = pipeline.run_train_nominal(nom)["eval"]
-    print(f"    nominal on 20 held-out episodes: success {ev['task_success']:.2f}, "
-          f"collision rate {ev['collision_rate']:.2f}, mean collisions "
-          f"{ev['mean_collisions']:.1f}")
-    cri = presets.critic_stage(task)
-    cri = replace(cri, run_dir=run_dir, results_dir=None,
-                  critic=replace(cri.critic, steps=3000))
-    print("\n3/3 train-critic: offline dual-head critic, plus a shuffled-label control")
-    quality = pipeline.run_train_critic(cri)["quality"]
-    for name, q in quality.items():
-        print(f"    {name:9s} held-out AUROC {q['auroc']:.3f}  from safe states "
-              f"{q['auroc_from_safe']:.3f}  ECE {q['ece']:.3f}")
-    print("\nDone. Full-size runs: see README (guardrl collect/train-nominal/train-critic).")
+    run_dir = pipeline.ARTIFACTS / task
+    manifest = run_dir / "MANIFEST.json"
+    if not manifest.is_file():
+        raise pipeline.ArtifactError(
+            f"no demo artifacts at {run_dir}; make them with `guardrl reproduce {task}` and "
+            f"`guardrl export-demo {task}`")
+    commands = json.loads(manifest.read_text())["commands"]
+    print(f"guardrl demo: {task}, trained artifacts from {run_dir} (made by: "
+          f"{commands.get('online', '?')})\n"
+          "Nominal and Guardrail on the same 20 held-out episodes...")
+    stage = pipeline.EvaluateStage(task=task, run_dir=run_dir, training_seeds=(0,),
+                                   episodes=20, methods=("nominal", "guardrail"),
+                                   results_dir=Path("runs/demo"), progress=True)
+    summary = pipeline.run_evaluate(stage)
+    print("\n" + methods_table(summary))
+    print(f"\nresults: {summary['results']}")
+    for figure in summary["figures"]:
+        print(f"figure:  {figure}")
+    print(f"({summary['wall_clock_seconds']:.0f} s)")
+
+
+def _export_demo(task: str, args: list[str]) -> None:
+    import tyro
+
+    from guardrl import pipeline
+    from guardrl.presets import RUNS
+
+    def command(run_dir: Path | None = None, training_seed: int = 0) -> str:
+        """Copy a trained guard's files into artifacts/TASK/ with a manifest (for the demo).
+
+        Args:
+            run_dir: run folder (default runs/TASK).
+            training_seed: which online run to export.
+        """
+        return str(pipeline.export_demo(task, run_dir or RUNS / task, training_seed))
+
+    print(tyro.cli(command, args=args, prog=f"guardrl export-demo {task}"))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -154,8 +164,9 @@ def main(argv: list[str] | None = None) -> int:
             _demo()
             return 0
         stages = _stages()
-        if command not in (*stages, "evaluate-nominal", "reproduce"):
-            known = ", ".join(["tasks", "demo", *stages, "evaluate-nominal", "reproduce"])
+        extra = ("evaluate-nominal", "reproduce", "export-demo")
+        if command not in (*stages, *extra):
+            known = ", ".join(["tasks", "demo", *stages, *extra])
             print(f"guardrl: unknown command {command!r}; commands: {known}", file=sys.stderr)
             return 2
         if not rest or rest[0].startswith("-"):
@@ -171,6 +182,9 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if command == "reproduce":
             _reproduce(task, flags)
+            return 0
+        if command == "export-demo":
+            _export_demo(task, flags)
             return 0
         config = _parse_stage(command, task, flags)
         _print(stages[command][1](config))

@@ -708,3 +708,41 @@ def run_reproduce(stage: ReproduceStage, say: Any = None) -> dict[str, Any]:
     atomic_write_json(Path(stage.results_dir) / task / "reproduce.json",
                       {**_result_header(clock.seconds), **summary})
     return summary
+
+
+ARTIFACTS = Path(__file__).resolve().parents[2] / "artifacts"
+"""Small committed artifacts for ``guardrl demo`` (the repository's ``artifacts/``)."""
+
+DEMO_FILES = ("nominal/actor.pt", "critic/critic.pt", "online/seed{seed}/critic.pt",
+              "online/seed{seed}/recovery.pt", "online/seed{seed}/guard.json")
+
+
+def export_demo(task: str, run_dir: Path, training_seed: int, out: Path = ARTIFACTS) -> Path:
+    """Copy the files a trained guard needs into ``out/<task>/`` with a manifest."""
+    import hashlib
+    import shutil
+
+    src, dst = Path(run_dir), Path(out) / task
+    files = {}
+    for pattern in DEMO_FILES:
+        rel = pattern.format(seed=training_seed)
+        source = src / rel
+        if not source.is_file():
+            raise ArtifactError(f"missing {source}; run `guardrl reproduce {task}` first")
+        target = dst / rel.replace(f"seed{training_seed}", "seed0")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(source, target)
+        files[str(target.relative_to(dst))] = hashlib.sha256(target.read_bytes()).hexdigest()
+    records = {name: (src / name / "command.txt").read_text().strip()
+               for name in ("dataset", "nominal", "critic")
+               if (src / name / "command.txt").exists()}
+    seed_dir = online_dir(src, training_seed)
+    if (seed_dir / "command.txt").exists():
+        records["online"] = (seed_dir / "command.txt").read_text().strip()
+    atomic_write_json(dst / "MANIFEST.json", {
+        "task": task, "source_run": str(src), "training_seed": training_seed,
+        "git_commit": git_commit(), "guardrl_version": __version__,
+        "commands": records, "sha256": files,
+        "note": "made by `guardrl export-demo`; every file is an output of the commands above",
+    })
+    return dst
