@@ -5,7 +5,8 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test demo lint venv clean bench-pointmaze bench-pointmaze-medium bench-pointmaze-large
+.PHONY: test demo lint venv clean bench-pointmaze bench-pointmaze-medium bench-pointmaze-large \
+	bench-guard-pointmaze-medium bench-guard-pointmaze-large
 
 venv: $(STAMP)
 
@@ -38,3 +39,11 @@ bench-pointmaze-medium bench-pointmaze-large: bench-pointmaze-%: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/guardrl collect pointmaze-$* --no-progress
 	OMP_NUM_THREADS=1 $(BIN)/guardrl train-nominal pointmaze-$* --no-progress
 	OMP_NUM_THREADS=1 $(BIN)/guardrl train-critic pointmaze-$* --no-progress
+
+# The guardrail on PointMaze (Issue 3 figures): every stage (skipping those already done),
+# online learning for 3 seeds, evaluation of Nominal / Full / Soft-only / Recovery-only on
+# 100 held-out episodes per seed, figures and the latency benchmark. ONLINE_STEPS defaults
+# to 30,000 per seed here (the thesis uses 100,000; about 10 minutes per seed on 2 cores).
+ONLINE_STEPS ?= 30000
+bench-guard-pointmaze-medium bench-guard-pointmaze-large: bench-guard-pointmaze-%: $(STAMP)
+	OMP_NUM_THREADS=1 $(BIN)/guardrl reproduce pointmaze-$* --online-steps $(ONLINE_STEPS) --no-progress
