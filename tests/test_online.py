@@ -31,15 +31,21 @@ def test_online_run_writes_the_guard_artifacts(tiny_guard_run: Path) -> None:
 
 def test_interrupted_online_run_resumes_from_its_checkpoint(
         tiny_guard_run: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    stage = tiny_online_stage(tiny_guard_run, total_steps=700, seed=1)
-    calls = {"n": 0}
+    stage = tiny_online_stage(tiny_guard_run, total_steps=1300, seed=1)
+    stage = replace(stage, online=replace(stage.online, checkpoint_every=1))  # type: ignore
     real = OnlineLearner.run_episode
+    episodes = {"n": 0}
 
     def interrupted(self, on_step):  # type: ignore[no-untyped-def]
-        def step() -> None:
+        episodes["n"] += 1
+        if episodes["n"] < 2:
+            return real(self, on_step)
+        steps = {"n": 0}
+
+        def step() -> None:  # killed 20 steps into the second episode
             on_step()
-            calls["n"] += 1
-            if calls["n"] == 450:
+            steps["n"] += 1
+            if steps["n"] == 20:
                 raise KeyboardInterrupt
 
         return real(self, step)
@@ -48,14 +54,15 @@ def test_interrupted_online_run_resumes_from_its_checkpoint(
     with pytest.raises(KeyboardInterrupt):
         pipeline.run_train_guard(stage)  # type: ignore[arg-type]
     checkpoint = tiny_guard_run / "online" / "seed1" / "checkpoint.pt"
-    saved = torch.load(checkpoint, weights_only=True)["counters"]["step"]
-    assert 100 <= saved < 450
+    saved = torch.load(checkpoint, weights_only=True)
+    assert saved["counters"]["episode"] == 1  # the first episode's end was checkpointed
+    first_episode_steps = saved["counters"]["step"]
     monkeypatch.setattr(OnlineLearner, "run_episode", real)
     summary = pipeline.run_train_guard(stage)  # type: ignore[arg-type]
-    assert summary["steps"] == 700
+    assert summary["steps"] == 1300
     history = torch.load(checkpoint, weights_only=True)["history"]
-    assert history[0]["step"] <= saved < history[-1]["step"] == 700
-    assert any(h["step"] == saved for h in history)  # the history before the kill is kept
+    assert history[0]["step"] == first_episode_steps  # resumed, not restarted
+    assert history[-1]["step"] == 1300
 
 
 def test_nominal_is_never_updated(tiny_guard_run: Path) -> None:
@@ -104,3 +111,25 @@ def test_missing_guard_gives_a_clear_error(tmp_path: Path) -> None:
     with pytest.raises(ArtifactError, match="no trained guard"):
         pipeline.load_guard("pointmaze-medium", tmp_path, tmp_path / "c.pt", "guardrail",
                             np.array([-1.0, -1.0]), np.array([1.0, 1.0]))
+
+
+def test_export_demo_round_trip(tiny_guard_run: Path, tmp_path: Path) -> None:
+    out = pipeline.export_demo("pointmaze-medium", tiny_guard_run, 0, out=tmp_path)
+    manifest = json.loads((out / "MANIFEST.json").read_text())
+    assert set(manifest["sha256"]) == {"nominal/actor.pt", "critic/critic.pt",
+                                       "online/seed0/critic.pt", "online/seed0/recovery.pt",
+                                       "online/seed0/guard.json"}
+    assert "online" in manifest["commands"]
+    stage = replace(presets.evaluate_stage("pointmaze-medium"), run_dir=out, training_seeds=(0,),
+                    episodes=1, methods=("nominal", "guardrail"), results_dir=tmp_path / "r",
+                    progress=False)
+    summary = pipeline.run_evaluate(stage)
+    assert set(summary["methods"]) == {"nominal", "guardrail"}
+
+
+def test_demo_without_artifacts_says_how_to_make_them(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setattr(pipeline, "ARTIFACTS", tmp_path)
+    assert main(["demo"]) == 1
+    assert "guardrl export-demo pointmaze-medium" in capsys.readouterr().err
