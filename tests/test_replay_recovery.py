@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -110,3 +112,17 @@ def test_recovery_loss_gradient_reaches_the_actor() -> None:
 
 def actor_config() -> RecoveryConfig:
     return RecoveryConfig(hidden_dim=8, safe_warmup=0)
+
+
+def test_csv_logger_widens_its_header_when_new_metrics_appear(tmp_path: Path) -> None:
+    import csv
+
+    from guardrl.logger import CSVLogger
+
+    log = CSVLogger(tmp_path / "m.csv")
+    log(1, {"charts/a": 1.0})
+    log(2, {"charts/a": 2.0, "losses/q": 0.5})
+    log(3, {"charts/a": 3.0, "losses/q": 0.25})
+    rows = list(csv.DictReader((tmp_path / "m.csv").open()))
+    assert [r["step"] for r in rows] == ["1", "2", "3"]
+    assert rows[0]["losses/q"] == "" and rows[2]["losses/q"] == "0.25"

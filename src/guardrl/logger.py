@@ -8,19 +8,29 @@ from typing import Any
 
 
 class CSVLogger:
-    """Append ``{name: value}`` rows to ``<run_dir>/<name>.csv``; columns fixed by the first row."""
+    """Append ``{name: value}`` rows to a CSV file.
+
+    Columns are the union of every key seen so far: when a row brings a new metric (losses
+    appear only once updates start), the file is rewritten with the wider header, earlier
+    rows keeping empty cells for it.
+    """
 
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fields: list[str] | None = None
+        self._fields: list[str] = []
+        self._rows: list[dict[str, Any]] = []
 
     def __call__(self, step: int, values: dict[str, Any]) -> None:
         row = {"step": step, **{k: float(v) for k, v in values.items()}}
-        new = self._fields is None
-        fields = self._fields = list(row) if self._fields is None else self._fields
-        with self.path.open("w" if new else "a", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=fields, extrasaction="ignore")
-            if new:
+        self._rows.append(row)
+        new = [k for k in row if k not in self._fields]
+        if new or len(self._rows) == 1:
+            self._fields.extend(new)
+            with self.path.open("w", newline="") as handle:
+                writer = csv.DictWriter(handle, fieldnames=self._fields)
                 writer.writeheader()
-            writer.writerow(row)
+                writer.writerows(self._rows)
+            return
+        with self.path.open("a", newline="") as handle:
+            csv.DictWriter(handle, fieldnames=self._fields).writerow(row)
