@@ -6,7 +6,8 @@
     guardrl evaluate-nominal TASK         re-evaluate a saved nominal on held-out seeds
     guardrl train-critic TASK [--flags]   offline dual-head safety critic + quality report
     guardrl train-guard TASK [--flags]    online guardrail learning (resumable)
-    guardrl evaluate TASK [--flags]       Nominal vs Full / Soft-only / Recovery-only
+    guardrl train-recovery-rl TASK        the Recovery RL baseline (Table C.2)
+    guardrl evaluate TASK [--flags]       Nominal, guard variants, DWA, Recovery RL rows
     guardrl bench-latency TASK            per-decision time of the guard (median, p99)
     guardrl reproduce TASK                every stage, data to figures, resumable
     guardrl export-demo TASK              copy a trained guard into artifacts/ for the demo
@@ -44,6 +45,8 @@ def _stages() -> dict[str, tuple[Callable[[str], Any], Callable[[Any], dict[str,
                         "Online guardrail learning (critic + Recovery Actor), resumable."),
         "evaluate": (presets.evaluate_stage, pipeline.run_evaluate,
                      "Evaluate Nominal and the guard variants on identical held-out seeds."),
+        "train-recovery-rl": (presets.recovery_rl_stage, pipeline.run_train_recovery_rl,
+                              "Train the Recovery RL baseline (Table C.2), resumable."),
         "bench-latency": (presets.latency_stage, pipeline.run_bench_latency,
                           "Per-decision wall time of a trained guard, per tier, one thread."),
     }

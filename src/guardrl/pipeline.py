@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from guardrl import __version__
+from guardrl.baselines.recovery_rl import RecoveryRLConfig
 from guardrl.critic import (
     CriticConfig,
     CriticTrainer,
@@ -378,12 +379,24 @@ class EvaluateStage:
     """Show progress bars."""
 
     def __post_init__(self) -> None:
-        unknown = set(self.methods) - {"nominal", *VARIANTS}
+        unknown = [m for m in self.methods if m not in ("nominal", "dwa", *VARIANTS)
+                   and not _is_recovery_rl(m)]
         if unknown:
-            raise ConfigError(f"unknown methods {sorted(unknown)}; choose from nominal, "
-                              f"{', '.join(VARIANTS)}")
+            raise ConfigError(f"unknown methods {sorted(unknown)}; choose from nominal, dwa, "
+                              f"{', '.join(VARIANTS)}, recovery_rl, recovery_rl_eps<x>")
         if self.episodes < 1 or not self.training_seeds:
             raise ConfigError("evaluate needs episodes ≥ 1 and at least one training seed")
+
+
+def _is_recovery_rl(method: str) -> bool:
+    if method == "recovery_rl":
+        return True
+    if method.startswith("recovery_rl_eps"):
+        try:
+            return 0.0 <= float(method.removeprefix("recovery_rl_eps")) <= 1.0
+        except ValueError:
+            return False
+    return False
 
 
 def nominal_actions(policy: Any, episodes: list[Any]) -> list[np.ndarray]:
@@ -508,6 +521,21 @@ def run_evaluate(stage: EvaluateStage) -> dict[str, Any]:
                 nominal = make_nominal(task, env, actor)
                 if method == "nominal":
                     return nominal
+                if method == "dwa":
+                    from guardrl.baselines.dwa import DWAConfig, DWAPolicy
+                    from guardrl.tasks.pointmaze import PointMazeTask
+
+                    if not isinstance(task, PointMazeTask):
+                        raise ConfigError(f"the DWA baseline is for PointMaze, not {task.name}")
+                    return DWAPolicy(task, env, nominal, DWAConfig(), seed=training_seed)
+                if _is_recovery_rl(method):
+                    from guardrl.baselines.recovery_rl import load_recovery_rl
+
+                    eps = None if method == "recovery_rl" else float(
+                        method.removeprefix("recovery_rl_eps"))
+                    switch = load_recovery_rl(run_dir / "recovery_rl" / f"seed{training_seed}",
+                                              low, high, threshold=eps)
+                    return GuardedPolicy(task, env, nominal, switch)
                 guard = load_guard(task.name, online_dir(run_dir, training_seed),
                                    run_dir / "critic" / "critic.pt", method, low, high)
                 return GuardedPolicy(task, env, nominal, guard)
@@ -746,3 +774,50 @@ def export_demo(task: str, run_dir: Path, training_seed: int, out: Path = ARTIFA
         "note": "made by `guardrl export-demo`; every file is an output of the commands above",
     })
     return dst
+
+
+# -- baselines (Table C.1, C.2) ----------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RecoveryRLStage:
+    """``guardrl train-recovery-rl TASK``: the Recovery RL baseline (Table C.2), resumable."""
+
+    task: str
+    """Task name."""
+    run_dir: Path
+    """Run folder; reads dataset/ and nominal/, writes ``recovery_rl/seed<seed>/``."""
+    recovery_rl: RecoveryRLConfig = field(default_factory=RecoveryRLConfig)
+    """Recovery RL parameters (Table C.2)."""
+    progress: bool = True
+    """Show progress bars."""
+
+
+def run_train_recovery_rl(stage: RecoveryRLStage) -> dict[str, Any]:
+    """Offline pretraining then online training of Q_risk and π_rec on the same data."""
+    from guardrl.baselines.recovery_rl import train_recovery_rl
+    from guardrl.data.dataset import load_episodes
+    from guardrl.labels import LabelConfig
+
+    task = make_task(stage.task)
+    run_dir = Path(stage.run_dir)
+    out = run_dir / "recovery_rl" / f"seed{stage.recovery_rl.seed}"
+    seed_everything(stage.recovery_rl.seed)
+    episodes, meta = load_episodes(run_dir / "dataset")
+    actor, _ = load_nominal(run_dir / "nominal" / "actor.pt")
+    env = task.make_env()
+    try:
+        nominal = make_nominal(task, env, actor)
+        # the n-step soft fields of the replay format are unused by Recovery RL
+        from guardrl.online import offline_transitions
+
+        offline = offline_transitions(episodes, nominal_actions(nominal, episodes),
+                                      OnlineConfig())
+        write_run_record(out, stage)
+        return train_recovery_rl(task, nominal, offline,
+                                 LabelConfig(**meta["metadata"]["labels"]),
+                                 float(meta["metadata"]["potential_scale"]), stage.recovery_rl,
+                                 env, out, progress=stage.progress,
+                                 log_fn=CSVLogger(out / "metrics.csv"))
+    finally:
+        env.close()

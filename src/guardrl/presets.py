@@ -27,6 +27,7 @@ from guardrl.pipeline import (
     LatencyStage,
     NominalStage,
     OnlineStage,
+    RecoveryRLStage,
 )
 from guardrl.recovery import RecoveryConfig
 from guardrl.tasks import make_task
@@ -85,3 +86,8 @@ def evaluate_stage(task_name: str) -> EvaluateStage:
 
 def latency_stage(task_name: str) -> LatencyStage:
     return LatencyStage(task=task_name, run_dir=RUNS / task_name, results_dir=RESULTS)
+
+
+def recovery_rl_stage(task_name: str) -> RecoveryRLStage:
+    """Recovery RL baseline with Table C.2's values."""
+    return RecoveryRLStage(task=task_name, run_dir=RUNS / task_name)
