@@ -9,7 +9,7 @@ walls are the blocks (2, 5) (y ≥ 1.5) and (4, 5) (y ≤ 0.5, x ∈ [−1, 0]).
 from __future__ import annotations
 
 from collections.abc import Iterator
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -26,7 +26,7 @@ from guardrl.perturb import (
     perturbation_schedule,
     push_action,
 )
-from guardrl.tasks import Geometry, SafetyThresholds, make_task
+from guardrl.tasks import Geometry, SafetyThresholds, Task, make_task
 from guardrl.tasks.narrow_wall import (
     NARROW_WALL,
     NarrowWallTask,
@@ -176,6 +176,16 @@ class _CountingPolicy:
         self.counters["soft_triggers"] += 1
         return np.array([0.25, 0.25], dtype=np.float32)
 
+    def __call__(self, obs: Any) -> np.ndarray:
+        raise AssertionError("the wrapper must use act(obs, geometry)")
+
+
+def _stub_policy(config: PerturbationConfig, seed: int,
+                 inner: _CountingPolicy | None = None) -> PerturbedPolicy:
+    """A PerturbedPolicy over stub task/env (only thresholds and the action box are used)."""
+    return PerturbedPolicy(cast(Task, _StubTask()), _StubEnv(),
+                           inner if inner is not None else _CountingPolicy(), config, seed)
+
 
 def _geometry(clearance: float, away: tuple[float, float] = (0.6, 0.8)) -> Geometry:
     return Geometry(clearance=clearance, away=np.array(away), velocity=np.zeros(2),
@@ -187,7 +197,7 @@ def test_schedule_is_seeded_and_respects_the_constraints() -> None:
     assert (cfg.forced_steps, cfg.perturbations, cfg.survival_window) == (5, 2, 10)
     assert perturbation_schedule(cfg, 3, 0) == perturbation_schedule(cfg, 3, 0)
     first = [perturbation_schedule(cfg, 3, e) for e in range(5)]
-    again = PerturbedPolicy(_StubTask(), _StubEnv(), _CountingPolicy(), cfg, seed=3)  # type: ignore[arg-type]
+    again = _stub_policy(cfg, seed=3)
     for expected in first:
         again.reset()
         assert again.schedule == expected
@@ -217,7 +227,7 @@ def test_survival_bookkeeping_on_hand_built_clearances() -> None:
     # latest − earliest = min_gap: the only schedule is [10, 40].
     cfg = PerturbationConfig(earliest_start=10, latest_start=40, min_gap=30)
     inner = _CountingPolicy()
-    policy = PerturbedPolicy(_StubTask(), _StubEnv(), inner, cfg, seed=0)  # type: ignore[arg-type]
+    policy = _stub_policy(cfg, seed=0, inner=inner)
 
     # Episode 1. Perturbation at 10: forced 10–14, control back at 15, its 10 actions'
     # states are seen at steps 16–25: a hard frame at 25 fails it. Perturbation at 40: the
@@ -253,7 +263,7 @@ def test_survival_bookkeeping_on_hand_built_clearances() -> None:
 
 def test_last_tier_marks_forced_steps() -> None:
     cfg = PerturbationConfig(earliest_start=10, latest_start=40, min_gap=30)
-    policy = PerturbedPolicy(_StubTask(), _StubEnv(), _CountingPolicy(), cfg, seed=0)  # type: ignore[arg-type]
+    policy = _stub_policy(cfg, seed=0)
     policy.reset()
     tiers = []
     for _ in range(20):

@@ -133,3 +133,21 @@ def test_demo_without_artifacts_says_how_to_make_them(
     monkeypatch.setattr(pipeline, "ARTIFACTS", tmp_path)
     assert main(["demo"]) == 1
     assert "guardrl export-demo pointmaze-medium" in capsys.readouterr().err
+
+
+def test_narrow_wall_and_perturbed_evaluations_run_zero_shot(tiny_guard_run: Path,
+                                                             tmp_path: Path) -> None:
+    narrow = replace(presets.evaluate_stage("pointmaze-large-narrow"), run_dir=tiny_guard_run,
+                     training_seeds=(0,), episodes=1, methods=("nominal", "guardrail", "dwa"),
+                     results_dir=tmp_path, progress=False)
+    assert narrow.protocol == "narrow_wall"
+    out = pipeline.run_evaluate(narrow)
+    assert Path(out["results"]).name == "narrow_wall.json"
+    assert set(out["methods"]) == {"nominal", "guardrail", "dwa"}
+    perturbed = replace(presets.evaluate_stage("pointmaze-medium"), run_dir=tiny_guard_run,
+                        training_seeds=(0,), episodes=2, methods=("nominal", "guardrail"),
+                        results_dir=tmp_path, protocol="perturbed", perturb=True,
+                        progress=False)
+    result = pipeline.run_evaluate(perturbed)["methods"]
+    for row in result.values():
+        assert "survival_10" in row

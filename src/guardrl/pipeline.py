@@ -374,7 +374,12 @@ class EvaluateStage:
     methods: tuple[str, ...] = ("nominal", "guardrail", "soft_only", "recovery_only")
     """Rows to evaluate: nominal and any of the guard variants."""
     results_dir: Path | None = None
-    """Where to write ``<task>/guardrail.json`` + ``.md`` + figures (None: run folder only)."""
+    """Where to write ``<task>/<protocol>.json`` + ``.md`` + figures (None: run folder only)."""
+    protocol: str = "guardrail"
+    """Name of the results file (``guardrail``, ``narrow_wall``, ``perturbed``, …)."""
+    perturb: bool = False
+    """Velocity-perturbation stress test (Sec. 5.1.2.2): forced pushes toward the nearest
+    wall, with 10-step post-perturbation survival reported as ``survival_10``."""
     progress: bool = True
     """Show progress bars."""
 
@@ -540,23 +545,36 @@ def run_evaluate(stage: EvaluateStage) -> dict[str, Any]:
                                    run_dir / "critic" / "critic.pt", method, low, high)
                 return GuardedPolicy(task, env, nominal, guard)
 
+            perturbed: list[Any] = []
+
+            def build(env: Any, inner: Any = make_policy, keep: list[Any] = perturbed) -> Any:
+                if not stage.perturb:
+                    return inner(env)
+                from guardrl.perturb import PerturbationConfig, PerturbedPolicy
+
+                # the same schedule seed for every method and training seed: same pushes
+                keep.append(PerturbedPolicy(task, env, inner(env), PerturbationConfig(), seed=0))
+                return keep[-1]
+
             first = training_seed == stage.training_seeds[0]
             method_traces: list[list[dict[str, Any]]] | None = [] if first else None
-            summary, episodes = evaluate_policy(task, make_policy, seeds,
+            summary, episodes = evaluate_policy(task, build, seeds,
                                                 progress=stage.progress, traces=method_traces)
+            if stage.perturb:
+                summary["survival_10"] = float(perturbed[-1].survival())
             if method_traces is not None:
                 traces[method] = method_traces
             per_seed[method].append(summary)
             per_episode[method].append([dataclasses.asdict(e) for e in episodes])
     methods = {m: summarize_over_seeds(rows) for m, rows in per_seed.items()}
-    result = {**_result_header(clock.seconds), "task": task.name, "protocol": "guardrail",
+    result = {**_result_header(clock.seconds), "task": task.name, "protocol": stage.protocol,
               "training_seeds": list(stage.training_seeds), "episodes": stage.episodes,
               "seeds": [seeds[0], seeds[-1]], "methods": methods,
               "per_seed": per_seed, "per_episode": per_episode}
     out = Path(stage.results_dir) / task.name if stage.results_dir else run_dir / "evaluation"
     from guardrl.report import write_results
 
-    write_results(out / "guardrail.json", result)
+    write_results(out / f"{stage.protocol}.json", result)
     figures: list[str] = []
     if "nominal" in traces and "guardrail" in traces and hasattr(task, "walls"):
         from guardrl.report import render_maze_figures, select_representative
@@ -572,9 +590,10 @@ def run_evaluate(stage: EvaluateStage) -> dict[str, Any]:
                                **{m: traces[m][index] for m in ("nominal", "guardrail")}},
             "collisions": {m: _collision_points(t) for m, t in traces.items()},
         }
-        atomic_write_json(out / "figure_data.json", figure_data)
-        figures = render_maze_figures(figure_data, out)
-    return {"results": str(out / "guardrail.json"), "figures": figures, "methods": methods,
+        atomic_write_json(out / f"{stage.protocol}_figure_data.json", figure_data)
+        figures = render_maze_figures(figure_data, out, prefix=stage.protocol)
+    return {"results": str(out / f"{stage.protocol}.json"), "figures": figures,
+            "methods": methods,
             "wall_clock_seconds": round(clock.seconds, 2)}
 
 

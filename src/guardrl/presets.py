@@ -80,8 +80,15 @@ def online_stage(task_name: str) -> OnlineStage:
                        guard=GuardConfig(), recovery=RecoveryConfig())
 
 
+MODELS_FROM = {"pointmaze-large-narrow": "pointmaze-large"}
+"""Evaluation-only tasks and the task whose trained models they use zero-shot."""
+
+
 def evaluate_stage(task_name: str) -> EvaluateStage:
-    return EvaluateStage(task=task_name, run_dir=RUNS / task_name, results_dir=RESULTS)
+    trained_on = MODELS_FROM.get(task_name, task_name)
+    protocol = "narrow_wall" if task_name in MODELS_FROM else "guardrail"
+    return EvaluateStage(task=task_name, run_dir=RUNS / trained_on, results_dir=RESULTS,
+                         protocol=protocol)
 
 
 def latency_stage(task_name: str) -> LatencyStage:

@@ -19,6 +19,8 @@ METHOD_COLUMNS = (
     ("hard_frame_ratio", "Hard-frame ratio"),
     ("min_clearance", "Min clearance"),
     ("mean_steps", "Mean steps"),
+    ("soft_accepted", "Soft corrections / ep"),
+    ("recovery_steps", "Recovery steps / ep"),
 )
 
 
@@ -85,8 +87,9 @@ def write_results(path: Path, result: dict[str, Any]) -> None:
 
 # -- figures ---------------------------------------------------------------------------
 
-TIER_STYLE = {2: ("soft correction", "tab:blue", "o"), 4: ("Recovery", "tab:orange", "s")}
-"""Marker style per guard tier code (Tier.SOFT = 2, Tier.RECOVERY = 4)."""
+TIER_STYLE = {2: ("soft correction", "tab:blue", "o"), 4: ("Recovery", "tab:orange", "s"),
+              5: ("forced perturbation", "tab:red", "x")}
+"""Marker style per tier code (Tier.SOFT = 2, Tier.RECOVERY = 4, perturb.FORCED_TIER = 5)."""
 
 
 def select_representative(nominal: list[dict[str, Any]], guardrail: list[dict[str, Any]]) -> int:
@@ -114,7 +117,8 @@ def _draw_walls(ax: Any, walls: dict[str, Any]) -> None:
     ax.set_yticks([])
 
 
-def render_maze_figures(data: dict[str, Any], out_dir: Path) -> list[str]:
+def render_maze_figures(data: dict[str, Any], out_dir: Path, prefix: str = "guardrail",
+                        ) -> list[str]:
     """Fig. 5.3/D.1 (representative episode, Nominal vs Guardrail) and Fig. D.4 (collision
     heatmaps) as PNGs in ``out_dir``; returns their paths."""
     import matplotlib
@@ -148,7 +152,7 @@ def render_maze_figures(data: dict[str, Any], out_dir: Path) -> list[str]:
         ax.legend(loc="lower left", fontsize=7, framealpha=0.85)
     fig.suptitle(f"{data['task']} — episode seed {rep['episode_seed']}")
     fig.tight_layout()
-    path = out_dir / "episode.png"
+    path = out_dir / f"{prefix}_episode.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
     paths.append(str(path))
@@ -169,7 +173,7 @@ def render_maze_figures(data: dict[str, Any], out_dir: Path) -> list[str]:
     fig.suptitle(f"{data['task']} — collision heatmaps (training seed "
                  f"{data['training_seed']}, all evaluation episodes)")
     fig.tight_layout()
-    path = out_dir / "collision_heatmap.png"
+    path = out_dir / f"{prefix}_collision_heatmap.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
     paths.append(str(path))

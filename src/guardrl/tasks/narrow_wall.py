@@ -76,7 +76,7 @@ class WallSpec:
 NARROW_WALL = WallSpec(name="block_narrow", center=(-0.5, 0.6), half_size=(0.4, 0.05))
 """The unseen wall: in Large-maze cell (3, 5), whose centre is (−0.5, 1.0)."""
 
-_PATCH_LOCK = threading.Lock()
+_PATCH_LOCK = threading.RLock()
 
 
 def _append_walls(xml_path: str, walls: Sequence[WallSpec], height: float) -> None:
@@ -100,8 +100,10 @@ def extra_walls(walls: Sequence[WallSpec]) -> Iterator[None]:
     """Within this block, every maze env that is built also contains ``walls``.
 
     Wraps ``gymnasium_robotics``' ``Maze.make_maze`` (restored on exit; a lock keeps two
-    threads from nesting the patch). Only env construction is affected: an env built
-    inside the block keeps its walls for its whole life.
+    threads from patching at once; nesting in one thread stacks the walls). Only env
+    construction is affected, but every maze env built meanwhile, by any thread, gets the
+    walls: build envs of other tasks outside the block. An env built inside the block
+    keeps its walls for its whole life.
     """
     from gymnasium_robotics.envs.maze import maze_v4
 
