@@ -633,6 +633,7 @@ def run_bench_latency(stage: LatencyStage) -> dict[str, Any]:
     from guardrl.guard import time_decisions
 
     torch.set_num_threads(1)
+    clock = Stopwatch()
     task = make_task(stage.task)
     run_dir = Path(stage.run_dir)
     env = task.make_env()
@@ -658,7 +659,7 @@ def run_bench_latency(stage: LatencyStage) -> dict[str, Any]:
                        run_dir / "critic" / "critic.pt", "guardrail", low, high)
     with threadpool_limits(limits=1):
         timing = time_decisions(guard, feats, acts, clear, appr, reset_each=True)
-    result = {**_result_header(0.0), "task": task.name, "protocol": "latency",
+    result = {**_result_header(clock.seconds), "task": task.name, "protocol": "latency",
               "threads": {"torch": torch.get_num_threads(),
                           "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS"),
                           "blas": "limited to 1 thread (threadpoolctl)"},
