@@ -30,13 +30,27 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
+OPTIONAL_COLUMNS = (("survival_10", "10-step survival"),)
+"""Columns shown only when the results carry them (the perturbation protocol)."""
+
+
 def methods_table(result: dict[str, Any]) -> str:
-    """Markdown table of ``result["methods"]`` with the metric columns of DESIGN.md."""
-    header = "| Method | " + " | ".join(title for _, title in METHOD_COLUMNS) + " |"
-    rule = "|---" * (len(METHOD_COLUMNS) + 1) + "|"
+    """Markdown table of ``result["methods"]`` with the metric columns of DESIGN.md; a
+    ``<metric>_std`` beside a metric (over training seeds) is shown as ``mean ± std``."""
+    rows_in = result["methods"]
+    columns = [*METHOD_COLUMNS, *[(k, t) for k, t in OPTIONAL_COLUMNS
+                                  if any(k in m for m in rows_in.values())]]
+    header = "| Method | " + " | ".join(title for _, title in columns) + " |"
+    rule = "|---" * (len(columns) + 1) + "|"
     rows = [header, rule]
-    for name, metrics in result["methods"].items():
-        cells = [_fmt(metrics.get(key, float("nan"))) for key, _ in METHOD_COLUMNS]
+    for name, metrics in rows_in.items():
+        cells = []
+        for key, _ in columns:
+            cell = _fmt(metrics.get(key, float("nan")))
+            std = metrics.get(f"{key}_std")
+            if std is not None and std >= 5e-4:  # hide float noise
+                cell += f" ± {_fmt(std)}"
+            cells.append(cell)
         rows.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(rows)
 
