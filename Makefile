@@ -50,15 +50,17 @@ bench-guard-pointmaze-medium bench-guard-pointmaze-large: bench-guard-pointmaze-
 	OMP_NUM_THREADS=1 $(BIN)/guardrl reproduce pointmaze-$* --online-steps $(ONLINE_STEPS) --no-progress
 
 # PointMaze baselines and generalisation (Issue 4 figures), after bench-guard-*: Recovery RL
-# for the same 3 seeds and online budget as the guard, then every row (Nominal, guard
-# variants, DWA, Recovery RL at ε 0.5 / 0.3 / 0.8) on the same held-out episodes, the
-# velocity-perturbation test, and (Large) the zero-shot Narrow Wall test.
-ALL_ROWS := nominal guardrail soft_only recovery_only dwa recovery_rl recovery_rl_eps0.3 recovery_rl_eps0.8
+# for the same 3 seeds and online budget as the guard, then the baseline rows (Nominal,
+# Guardrail, DWA, Recovery RL at ε 0.5 and 0.8) on the same held-out episodes
+# (results/TASK/baselines.json), the velocity-perturbation test (perturbed.json) and, for
+# Large, the zero-shot Narrow Wall test (results/pointmaze-large-narrow/narrow_wall.json).
+BASELINE_ROWS := nominal guardrail dwa recovery_rl recovery_rl_eps0.8
 bench-baselines-pointmaze-medium bench-baselines-pointmaze-large: bench-baselines-pointmaze-%: $(STAMP)
 	for seed in 0 1 2; do OMP_NUM_THREADS=1 $(BIN)/guardrl train-recovery-rl pointmaze-$* \
 		--recovery-rl.seed $$seed --recovery-rl.total-steps $(ONLINE_STEPS) --no-progress || exit 1; done
-	OMP_NUM_THREADS=1 $(BIN)/guardrl evaluate pointmaze-$* --methods $(ALL_ROWS) --no-progress
+	OMP_NUM_THREADS=1 $(BIN)/guardrl evaluate pointmaze-$* --protocol baselines \
+		--methods $(BASELINE_ROWS) --no-progress
 	OMP_NUM_THREADS=1 $(BIN)/guardrl evaluate pointmaze-$* --protocol perturbed --perturb \
-		--methods nominal guardrail dwa recovery_rl --no-progress
+		--methods nominal guardrail --no-progress
 	if [ "$*" = large ]; then OMP_NUM_THREADS=1 $(BIN)/guardrl evaluate pointmaze-large-narrow \
-		--methods nominal guardrail dwa recovery_rl --no-progress; fi
+		--methods nominal guardrail --no-progress; fi
