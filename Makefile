@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test demo lint venv clean bench-pointmaze bench-pointmaze-medium bench-pointmaze-large \
+.PHONY: test demo lint venv clean bench-alloc bench-pointmaze bench-pointmaze-medium bench-pointmaze-large \
 	bench-guard-pointmaze-medium bench-guard-pointmaze-large \
 	bench-baselines-pointmaze-medium bench-baselines-pointmaze-large
 
@@ -64,3 +64,7 @@ bench-baselines-pointmaze-medium bench-baselines-pointmaze-large: bench-baseline
 		--methods nominal guardrail --no-progress
 	if [ "$*" = large ]; then OMP_NUM_THREADS=1 $(BIN)/guardrl evaluate pointmaze-large-narrow \
 		--methods nominal guardrail --no-progress; fi
+
+# Heap memory per guard decision (leak check + transient peak), from the demo artifacts.
+bench-alloc: $(STAMP)
+	OMP_NUM_THREADS=1 $(BIN)/python benchmarks/alloc_per_decision.py
