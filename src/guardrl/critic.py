@@ -173,7 +173,7 @@ def _check_float(
 # --------------------------------------------------------------------------------------
 
 
-def _mlp(in_dim: int, hidden_dim: int, hidden_layers: int, out_dim: int) -> nn.Sequential:
+def mlp(in_dim: int, hidden_dim: int, hidden_layers: int, out_dim: int) -> nn.Sequential:
     layers: list[nn.Module] = []
     width = in_dim
     for _ in range(hidden_layers):
@@ -190,7 +190,7 @@ class QNet(nn.Module):
         self, feature_dim: int, action_dim: int, hidden_dim: int, hidden_layers: int
     ) -> None:
         super().__init__()
-        self.net = _mlp(feature_dim + action_dim, hidden_dim, hidden_layers, 2)
+        self.net = mlp(feature_dim + action_dim, hidden_dim, hidden_layers, 2)
 
     @property
     def head(self) -> nn.Linear:
@@ -227,7 +227,7 @@ class ValueNet(nn.Module):
 
     def __init__(self, feature_dim: int, hidden_dim: int, hidden_layers: int) -> None:
         super().__init__()
-        self.net = _mlp(feature_dim, hidden_dim, hidden_layers, 2)
+        self.net = mlp(feature_dim, hidden_dim, hidden_layers, 2)
 
     def forward(self, phi: Tensor) -> tuple[Tensor, Tensor]:
         """Return ``(V_H, V_S)``, each of shape (B,)."""

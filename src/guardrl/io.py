@@ -120,3 +120,23 @@ def check_finite(name: str, array: np.ndarray, shape: tuple[int, ...] | None = N
     if not np.all(np.isfinite(arr)):
         bad = np.argwhere(~np.isfinite(arr))[:3].tolist()
         raise InvalidInputError(f"{name}: expected finite values, got NaN/inf at {bad}")
+
+
+def rng_state(rng: np.random.Generator) -> dict[str, Any]:
+    """A numpy PCG64 generator's state as checkpoint-safe plain types (big ints as str)."""
+    state = rng.bit_generator.state
+    inner = state["state"]
+    return {"bit_generator": state["bit_generator"], "state": str(inner["state"]),
+            "inc": str(inner["inc"]), "has_uint32": state["has_uint32"],
+            "uinteger": state["uinteger"]}
+
+
+def rng_from_state(saved: dict[str, Any]) -> np.random.Generator:
+    """Rebuild the generator saved by :func:`rng_state`."""
+    rng = np.random.default_rng()
+    rng.bit_generator.state = {
+        "bit_generator": saved["bit_generator"],
+        "state": {"state": int(saved["state"]), "inc": int(saved["inc"])},
+        "has_uint32": saved["has_uint32"], "uinteger": saved["uinteger"],
+    }
+    return rng

@@ -38,10 +38,16 @@ from tqdm.auto import tqdm
 from guardrl import __version__
 from guardrl.critic import SafetyCritic, q_loss, v_loss
 from guardrl.data.dataset import EpisodeRecord
-from guardrl.data.replay import ReplayBuffer, concat_batches, episode_transitions
+from guardrl.data.replay import (
+    ReplayBuffer,
+    concat_batches,
+    episode_transitions,
+    replay_from_tensors,
+    replay_to_tensors,
+)
 from guardrl.errors import ArtifactError, ConfigError
 from guardrl.guard import GuardConfig, Guardrail, Tier
-from guardrl.io import atomic_write_bytes
+from guardrl.io import atomic_write_bytes, rng_from_state, rng_state
 from guardrl.labels import LabelConfig, compute_labels
 from guardrl.recovery import RecoveryActor, RecoveryConfig, recovery_loss
 from guardrl.tasks.base import Task
@@ -398,8 +404,8 @@ class OnlineLearner:
             "critic_optim": st.critic_optim.state_dict(),
             "value_optim": st.value_optim.state_dict(),
             "recovery_optim": st.recovery_optim.state_dict(),
-            "replay": _replay_to_tensors(st.replay),
-            "rng": _rng_state(st.rng),
+            "replay": replay_to_tensors(st.replay),
+            "rng": rng_state(st.rng),
             "counters": {"step": st.step, "episode": st.episode, "updates": st.updates,
                          "recovery_updates": st.recovery_updates},
             "history": st.history,
@@ -422,41 +428,11 @@ class OnlineLearner:
         st.critic_optim.load_state_dict(payload["critic_optim"])
         st.value_optim.load_state_dict(payload["value_optim"])
         st.recovery_optim.load_state_dict(payload["recovery_optim"])
-        st.replay = _replay_from_tensors(payload["replay"])
-        st.rng = _rng_from_state(payload["rng"])
+        st.replay = replay_from_tensors(payload["replay"])
+        st.rng = rng_from_state(payload["rng"])
         counters = payload["counters"]
         st.step, st.episode = int(counters["step"]), int(counters["episode"])
         st.updates, st.recovery_updates = int(counters["updates"]), int(
             counters["recovery_updates"])
         st.history = list(payload["history"])
         self.guard.refresh(critic=st.critic, reference=st.reference, recovery=st.recovery)
-
-
-def _replay_to_tensors(replay: ReplayBuffer) -> dict[str, Any]:
-    state = replay.state()
-    data = state["data"]
-    assert isinstance(data, dict)
-    return {**state, "data": {k: torch.from_numpy(v) for k, v in data.items()}}
-
-
-def _replay_from_tensors(state: dict[str, Any]) -> ReplayBuffer:
-    return ReplayBuffer.from_state({**state, "data": {k: v.numpy()
-                                                      for k, v in state["data"].items()}})
-
-
-def _rng_state(rng: np.random.Generator) -> dict[str, Any]:
-    state = rng.bit_generator.state
-    inner = state["state"]
-    return {"bit_generator": state["bit_generator"], "state": str(inner["state"]),
-            "inc": str(inner["inc"]), "has_uint32": state["has_uint32"],
-            "uinteger": state["uinteger"]}
-
-
-def _rng_from_state(saved: dict[str, Any]) -> np.random.Generator:
-    rng = np.random.default_rng()
-    rng.bit_generator.state = {
-        "bit_generator": saved["bit_generator"],
-        "state": {"state": int(saved["state"]), "inc": int(saved["inc"])},
-        "has_uint32": saved["has_uint32"], "uinteger": saved["uinteger"],
-    }
-    return rng

@@ -61,19 +61,18 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from guardrl import __version__
-from guardrl.critic import _mlp
-from guardrl.data.replay import ReplayBuffer, episode_transitions
+from guardrl.critic import mlp
+from guardrl.data.replay import (
+    ReplayBuffer,
+    episode_transitions,
+    replay_from_tensors,
+    replay_to_tensors,
+)
 from guardrl.errors import ArtifactError, ConfigError, InvalidInputError
 from guardrl.guard import Tier
-from guardrl.io import atomic_write_bytes, atomic_write_json
+from guardrl.io import atomic_write_bytes, atomic_write_json, rng_from_state, rng_state
 from guardrl.labels import LabelConfig, hard_label
-from guardrl.online import (
-    NominalFn,
-    _replay_from_tensors,
-    _replay_to_tensors,
-    _rng_from_state,
-    _rng_state,
-)
+from guardrl.online import NominalFn
 from guardrl.tasks.base import Task
 
 __all__ = [
@@ -204,7 +203,7 @@ class RiskCritic(nn.Module):
         super().__init__()
         self.feature_dim, self.action_dim = feature_dim, action_dim
         width = feature_dim + action_dim
-        self.q = nn.ModuleList([_mlp(width, hidden_dim, hidden_layers, 1) for _ in range(2)])
+        self.q = nn.ModuleList([mlp(width, hidden_dim, hidden_layers, 1) for _ in range(2)])
         self.q_target = copy.deepcopy(self.q)
         self.q_target.requires_grad_(False)
 
@@ -245,7 +244,7 @@ class RecoveryPolicy(nn.Module):
             raise InvalidInputError(f"RecoveryPolicy: need a finite box with low < high of "
                                     f"size {action_dim}, got {low_arr} and {high_arr}")
         self.feature_dim, self.action_dim = feature_dim, action_dim
-        self.net = _mlp(feature_dim, hidden_dim, hidden_layers, action_dim)
+        self.net = mlp(feature_dim, hidden_dim, hidden_layers, action_dim)
         self.low: Tensor
         self.high: Tensor
         # not persistent: the box comes from the env at load time (and is checked there)
@@ -654,7 +653,7 @@ class RecoveryRLLearner:
             "critic": st.critic.state_dict(), "policy": st.policy.state_dict(),
             "critic_optim": st.critic_optim.state_dict(),
             "policy_optim": st.policy_optim.state_dict(),
-            "replay": _replay_to_tensors(st.replay), "rng": _rng_state(st.rng),
+            "replay": replay_to_tensors(st.replay), "rng": rng_state(st.rng),
             "counters": {"step": st.step, "episode": st.episode, "updates": st.updates,
                          "pretrain_updates": st.pretrain_updates},
             "history": st.history,
@@ -679,8 +678,8 @@ class RecoveryRLLearner:
             st.policy_optim.load_state_dict(payload["policy_optim"])
         except (KeyError, RuntimeError, ValueError) as exc:
             raise ArtifactError(f"{path} does not match this Recovery RL config: {exc}") from exc
-        st.replay = _replay_from_tensors(payload["replay"])
-        st.rng = _rng_from_state(payload["rng"])
+        st.replay = replay_from_tensors(payload["replay"])
+        st.rng = rng_from_state(payload["rng"])
         counters = payload["counters"]
         st.step, st.episode = int(counters["step"]), int(counters["episode"])
         st.updates = int(counters["updates"])

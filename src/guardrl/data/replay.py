@@ -17,6 +17,7 @@ dataset use, so online and offline samples carry exactly the same fields:
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -139,3 +140,19 @@ class ReplayBuffer:
 def concat_batches(*batches: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Concatenate sampled batches field by field."""
     return {k: np.concatenate([b[k] for b in batches]) for k in FIELDS}
+
+
+def replay_to_tensors(replay: ReplayBuffer) -> dict[str, Any]:
+    """:meth:`ReplayBuffer.state` with tensors, loadable by ``torch.load(weights_only=True)``."""
+    import torch
+
+    state = replay.state()
+    data = state["data"]
+    assert isinstance(data, dict)
+    return {**state, "data": {k: torch.from_numpy(v) for k, v in data.items()}}
+
+
+def replay_from_tensors(state: dict[str, Any]) -> ReplayBuffer:
+    """Inverse of :func:`replay_to_tensors`."""
+    return ReplayBuffer.from_state({**state, "data": {k: v.numpy()
+                                                      for k, v in state["data"].items()}})
