@@ -120,16 +120,27 @@ class CriticStage:
             raise ConfigError(f"event_horizon must be ≥ 0, got {self.event_horizon}")
 
 
+CODE_PATHS = ("src", "benchmarks", "pyproject.toml", "constraints.txt", "Makefile")
+"""What a result depends on: a change elsewhere (README, results) does not make it dirty."""
+
+_COMMIT_AT_START: str | None = None
+
+
 def git_commit() -> str:
-    """The current git commit (``+dirty`` if tracked files differ), or 'unknown'."""
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                              check=True, timeout=5).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, check=True, timeout=5).stdout
-        return head + ("+dirty" if dirty.strip() else "")
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
+    """The git commit the running code came from, read once when the process first asks
+    (a stage asks as it starts), with ``+dirty`` if code files differed from it then."""
+    global _COMMIT_AT_START
+    if _COMMIT_AT_START is None:
+        try:
+            head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                                  check=True, timeout=5).stdout.strip()
+            dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no",
+                                    "--", *CODE_PATHS], capture_output=True, text=True,
+                                   check=True, timeout=5).stdout
+            _COMMIT_AT_START = head + ("+dirty" if dirty.strip() else "")
+        except (OSError, subprocess.SubprocessError):
+            _COMMIT_AT_START = "unknown"
+    return _COMMIT_AT_START
 
 
 def _result_header(seconds: float, **extra: Any) -> dict[str, Any]:
@@ -145,6 +156,7 @@ def _result_header(seconds: float, **extra: Any) -> dict[str, Any]:
 
 def run_collect(stage: CollectStage) -> dict[str, Any]:
     """Collect, label and store the offline dataset; return its composition."""
+    git_commit()  # pin the provenance stamp to the code this run started from
     task = make_task(stage.task)
     clock = Stopwatch()
     seed_everything(stage.collect.seed)
@@ -171,6 +183,7 @@ def run_collect(stage: CollectStage) -> dict[str, Any]:
 
 def run_train_nominal(stage: NominalStage) -> dict[str, Any]:
     """Record expert demos, clone them, save the frozen actor, evaluate it."""
+    git_commit()  # pin the provenance stamp to the code this run started from
     task = make_task(stage.task)
     out = Path(stage.run_dir) / "nominal"
     clock = Stopwatch()
@@ -279,6 +292,7 @@ def critic_quality(critic: SafetyCritic, data: OfflineDataset, horizon: int,
 
 def run_train_critic(stage: CriticStage) -> dict[str, Any]:
     """Train the offline critic (and the shuffled-label control), report held-out quality."""
+    git_commit()  # pin the provenance stamp to the code this run started from
     task = make_task(stage.task)
     if stage.critic.feature_dim != task.feature_dim:
         raise ConfigError(
@@ -502,6 +516,7 @@ def load_guard(task_name: str, out: Path, reference_critic: Path, variant: str,
 
 def run_evaluate(stage: EvaluateStage) -> dict[str, Any]:
     """Nominal and guard variants on the same held-out seeds, per training seed."""
+    git_commit()  # pin the provenance stamp to the code this run started from
     from guardrl.evaluate import GuardedPolicy, summarize_over_seeds
 
     task = make_task(stage.task)
@@ -625,6 +640,7 @@ class LatencyStage:
 
 def run_bench_latency(stage: LatencyStage) -> dict[str, Any]:
     """Time ``Guardrail.decide`` per tier on real recorded states, on one thread."""
+    git_commit()  # pin the provenance stamp to the code this run started from
     import os
 
     from threadpoolctl import threadpool_limits
