@@ -102,7 +102,7 @@ def write_results(path: Path, result: dict[str, Any]) -> None:
 # -- figures ---------------------------------------------------------------------------
 
 TIER_STYLE = {2: ("soft correction", "tab:blue", "o"), 4: ("Recovery", "tab:orange", "s"),
-              5: ("forced perturbation", "tab:red", "x")}
+              5: ("forced perturbation", "tab:purple", "D")}
 """Marker style per tier code (Tier.SOFT = 2, Tier.RECOVERY = 4, perturb.FORCED_TIER = 5)."""
 
 
