@@ -25,7 +25,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import io
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,6 +48,7 @@ from guardrl.errors import ArtifactError, ConfigError
 from guardrl.guard import GuardConfig, Guardrail, Tier
 from guardrl.io import atomic_write_bytes, rng_from_state, rng_state
 from guardrl.labels import LabelConfig, compute_labels
+from guardrl.learner import run_interaction
 from guardrl.recovery import RecoveryActor, RecoveryConfig, recovery_loss
 from guardrl.tasks.base import Task
 
@@ -341,57 +341,29 @@ class OnlineLearner:
                                                   self.config.soft_n_step,
                                                   self.config.soft_discount))
 
+    def pretrain(self, progress: bool) -> None:
+        """Before interaction: pre-train the Recovery Actor on the offline data."""
+        if self.config.recovery_pretrain:
+            self.pretrain_recovery(progress)
+
+    def update_step(self) -> dict[str, float]:
+        stats: dict[str, float] = {}
+        for _ in range(self.config.updates_per_step):
+            stats = self.update()
+        return stats
+
+    def after_step(self) -> None:
+        """Copy the current critic into the reference critic every ``reference_sync``."""
+        st, sync = self.state, self.config.reference_sync
+        if sync and st.step % sync == 0:
+            st.reference.load_state_dict(st.critic.state_dict())
+            self.guard.refresh(reference=st.reference)
+
     def train(self, checkpoint: Path | None = None, progress: bool = True,
               log_fn: Callable[[int, dict[str, float]], None] | None = None) -> OnlineState:
         """Interact and learn until ``total_steps``; checkpoint and resume via ``checkpoint``."""
-        cfg, st = self.config, self.state
-        if checkpoint is not None and checkpoint.exists():
-            self.load(checkpoint)
-            st = self.state
-        elif cfg.recovery_pretrain:
-            self.pretrain_recovery(progress)
-        recent: deque[dict[str, float]] = deque(maxlen=20)
-        bar = tqdm(total=cfg.total_steps, initial=st.step, desc=f"online {self.task.name}",
-                   unit="step", disable=not progress)
-        last_stats: dict[str, float] = {}
-        next_checkpoint = (st.step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
-
-        def on_step() -> None:
-            nonlocal last_stats
-            bar.update(1)
-            if st.step >= cfg.update_after and st.step % cfg.update_every == 0:
-                for _ in range(cfg.updates_per_step):
-                    last_stats = self.update()
-            if cfg.reference_sync and st.step % cfg.reference_sync == 0:
-                st.reference.load_state_dict(st.critic.state_dict())
-                self.guard.refresh(reference=st.reference)
-
-        try:
-            while st.step < cfg.total_steps:
-                episode = self.run_episode(on_step)
-                recent.append(episode)
-                summary = {
-                    "charts/collision_rate": float(np.mean([e["collisions"] > 0 for e in recent])),
-                    "charts/success_rate": float(np.mean([e["success"] for e in recent])),
-                    "charts/soft_per_step": float(sum(e["soft"] for e in recent)
-                                                  / max(sum(e["steps"] for e in recent), 1)),
-                    "charts/recovery_per_step": float(sum(e["recovery"] for e in recent)
-                                                      / max(sum(e["steps"] for e in recent), 1)),
-                }
-                st.history.append({"step": float(st.step), **episode})
-                bar.set_postfix(coll=f"{summary['charts/collision_rate']:.2f}",
-                                soft=f"{summary['charts/soft_per_step']:.3f}",
-                                rec=f"{summary['charts/recovery_per_step']:.3f}")
-                if log_fn is not None:
-                    log_fn(st.step, {**summary, **last_stats})
-                if checkpoint is not None and st.step >= next_checkpoint:
-                    self.save(checkpoint)
-                    next_checkpoint += cfg.checkpoint_every
-        finally:
-            bar.close()
-        if checkpoint is not None:
-            self.save(checkpoint)
-        return st
+        run_interaction(self, checkpoint, f"online {self.task.name}", progress, log_fn)
+        return self.state
 
     # -- checkpoints ------------------------------------------------------------------
     def save(self, path: Path) -> None:

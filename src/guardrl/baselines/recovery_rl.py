@@ -48,7 +48,6 @@ import dataclasses
 import io
 import math
 import time
-from collections import deque
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -72,6 +71,7 @@ from guardrl.errors import ArtifactError, ConfigError, InvalidInputError
 from guardrl.guard import Tier
 from guardrl.io import atomic_write_bytes, atomic_write_json, rng_from_state, rng_state
 from guardrl.labels import LabelConfig, hard_label
+from guardrl.learner import run_interaction
 from guardrl.online import NominalFn
 from guardrl.tasks.base import Task
 
@@ -589,6 +589,14 @@ class RecoveryRLLearner:
                                                   self.config.risk_discount))
         return np.asarray(hard)
 
+    def update_step(self) -> dict[str, float]:
+        stats = self.update(self.sample())
+        self.state.updates += 1
+        return stats
+
+    def after_step(self) -> None:
+        """Nothing to do between steps."""
+
     def train(self, checkpoint: Path | None = None, progress: bool = True,
               log_fn: Callable[[int, dict[str, float]], None] | None = None,
               ) -> RecoveryRLState:
@@ -598,50 +606,9 @@ class RecoveryRLLearner:
         pre-training again) and the state is saved at episode ends every
         ``checkpoint_every`` steps and at the end.
         """
-        cfg = self.config
-        if checkpoint is not None and checkpoint.exists():
-            self.load(checkpoint)
-        else:
-            self.pretrain(progress)
-        st = self.state
-        self.resumed_from = st.step
-        recent: deque[dict[str, float]] = deque(maxlen=20)
-        bar = tqdm(total=cfg.total_steps, initial=min(st.step, cfg.total_steps),
-                   desc=f"recovery-rl {self.task.name}", unit="step", disable=not progress)
-        last: dict[str, float] = {}
-        next_checkpoint = (st.step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
-
-        def on_step() -> None:
-            nonlocal last
-            bar.update(1)
-            if st.step >= cfg.update_after and st.step % cfg.update_every == 0:
-                last = self.update(self.sample())
-                st.updates += 1
-
-        try:
-            while st.step < cfg.total_steps:
-                episode = self.run_episode(on_step)
-                recent.append(episode)
-                steps = max(sum(e["steps"] for e in recent), 1.0)
-                summary = {
-                    "charts/collision_rate": float(np.mean([e["collisions"] > 0
-                                                            for e in recent])),
-                    "charts/success_rate": float(np.mean([e["success"] for e in recent])),
-                    "charts/recovery_per_step": sum(e["recovery"] for e in recent) / steps,
-                }
-                st.history.append({"step": float(st.step), **episode})
-                bar.set_postfix(coll=f"{summary['charts/collision_rate']:.2f}",
-                                rec=f"{summary['charts/recovery_per_step']:.3f}")
-                if log_fn is not None:
-                    log_fn(st.step, {**summary, **last})
-                if checkpoint is not None and st.step >= next_checkpoint:
-                    self.save(checkpoint)
-                    next_checkpoint = (st.step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
-        finally:
-            bar.close()
-        if checkpoint is not None:
-            self.save(checkpoint)
-        return st
+        self.resumed_from = run_interaction(self, checkpoint, f"recovery-rl {self.task.name}",
+                                            progress, log_fn)
+        return self.state
 
     # -- checkpoints ------------------------------------------------------------------
     def save(self, path: Path) -> None:
