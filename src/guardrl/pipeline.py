@@ -713,8 +713,9 @@ class ReproduceStage:
     """Show progress bars."""
 
 
-ONLINE_STEPS_PER_SECOND = 55.0
-"""Measured online-learning throughput on the 2-core reference machine (PointMaze)."""
+ONLINE_STEPS_PER_SECOND = 100.0
+"""Online-learning throughput measured on the 2-core reference machine (PointMaze: 30,000
+steps in 224–337 s per seed, results/pointmaze-*/reproduce.json)."""
 
 
 def expected_seconds(stage: ReproduceStage) -> float:
