@@ -151,3 +151,14 @@ def test_narrow_wall_and_perturbed_evaluations_run_zero_shot(tiny_guard_run: Pat
     result = pipeline.run_evaluate(perturbed)["methods"]
     for row in result.values():
         assert "survival_10" in row
+
+
+def test_robustness_stage_writes_results_table_and_figure(tiny_guard_run: Path,
+                                                          tmp_path: Path) -> None:
+    stage = replace(presets.robustness_stage("pointmaze-medium"), run_dir=tiny_guard_run,
+                    results_dir=tmp_path, episodes=1, progress=False)
+    out = pipeline.run_robustness_stage(stage)
+    result = json.loads(Path(out["results"]).read_text())
+    assert {"clean", "seeker", "random", "intermittent20"} <= set(result["conditions"])
+    assert "git_commit" in result and Path(out["figure"]).stat().st_size > 10_000
+    assert (tmp_path / "pointmaze-medium" / "robustness.md").read_text().startswith("#")

@@ -9,6 +9,7 @@
     guardrl train-recovery-rl TASK        the Recovery RL baseline (Table C.2)
     guardrl evaluate TASK [--flags]       Nominal, guard variants, DWA, Recovery RL rows
     guardrl bench-latency TASK            per-decision time of the guard (median, p99)
+    guardrl robustness TASK               sensor/actuator faults, compromised nominals
     guardrl reproduce TASK                every stage, data to figures, resumable
     guardrl export-demo TASK              copy a trained guard into artifacts/ for the demo
     guardrl demo                          Nominal vs Guardrail from the committed artifacts
@@ -47,6 +48,8 @@ def _stages() -> dict[str, tuple[Callable[[str], Any], Callable[[Any], dict[str,
                      "Evaluate Nominal and the guard variants on identical held-out seeds."),
         "train-recovery-rl": (presets.recovery_rl_stage, pipeline.run_train_recovery_rl,
                               "Train the Recovery RL baseline (Table C.2), resumable."),
+        "robustness": (presets.robustness_stage, pipeline.run_robustness_stage,
+                       "Fault injection and compromised nominals: Nominal vs Guardrail."),
         "bench-latency": (presets.latency_stage, pipeline.run_bench_latency,
                           "Per-decision wall time of a trained guard, per tier, one thread."),
     }

@@ -858,3 +858,48 @@ def run_train_recovery_rl(stage: RecoveryRLStage) -> dict[str, Any]:
                                  log_fn=CSVLogger(out / "metrics.csv"))
     finally:
         env.close()
+
+
+# -- robustness (Issue 8: fault injection, compromised nominals) -------------------------
+
+
+@dataclass(frozen=True)
+class RobustnessStage:
+    """``guardrl robustness TASK``: Nominal vs Guardrail under sensor/actuator faults and
+    compromised nominals (collision-seeking, random, 20% of episodes hijacked)."""
+
+    task: str
+    """Task name."""
+    run_dir: Path
+    """Run folder with nominal/, critic/ and online/seed<training_seed>/."""
+    results_dir: Path = Path("results")
+    """Where ``<task>/robustness.json`` + ``.md`` + ``.png`` go."""
+    training_seed: int = 0
+    """Which trained guard to test."""
+    episodes: int = 100
+    """Held-out episodes per condition (the same seeds for every condition and method)."""
+    progress: bool = True
+    """Show progress bars."""
+
+
+def run_robustness_stage(stage: RobustnessStage) -> dict[str, Any]:
+    """Run every fault condition and write the results, table and figure."""
+    from guardrl.io import atomic_write_bytes
+    from guardrl.robustness import (
+        RobustnessLevels,
+        robustness_figure,
+        robustness_markdown,
+        run_robustness,
+    )
+
+    git_commit()
+    clock = Stopwatch()
+    result = run_robustness(stage.task, Path(stage.run_dir), stage.training_seed,
+                            stage.episodes, RobustnessLevels(), stage.progress)
+    result = {**_result_header(clock.seconds), **result}
+    out = Path(stage.results_dir) / stage.task
+    atomic_write_json(out / "robustness.json", result)
+    atomic_write_bytes(out / "robustness.md", robustness_markdown(result).encode())
+    figure = robustness_figure(result, out / "robustness.png")
+    return {"results": str(out / "robustness.json"), "figure": str(figure),
+            "wall_clock_seconds": round(clock.seconds, 1)}

@@ -28,6 +28,7 @@ from guardrl.pipeline import (
     NominalStage,
     OnlineStage,
     RecoveryRLStage,
+    RobustnessStage,
 )
 from guardrl.recovery import RecoveryConfig
 from guardrl.tasks import make_task
@@ -98,3 +99,8 @@ def latency_stage(task_name: str) -> LatencyStage:
 def recovery_rl_stage(task_name: str) -> RecoveryRLStage:
     """Recovery RL baseline with Table C.2's values."""
     return RecoveryRLStage(task=task_name, run_dir=RUNS / task_name)
+
+
+def robustness_stage(task_name: str) -> RobustnessStage:
+    return RobustnessStage(task=task_name, run_dir=RUNS / MODELS_FROM.get(task_name, task_name),
+                           results_dir=RESULTS)

@@ -1,0 +1,499 @@
+"""Fault injection and compromised nominals (Issue 8, items 4 and 5).
+
+Two families of stress conditions, both usable with :func:`guardrl.evaluate.run_episode`
+unchanged (every wrapper implements ``act(obs, geometry)``, ``__call__(obs)`` and
+``reset()``):
+
+* **Faults** (:class:`FaultConfig`) act on what the *guard sees* or what the *env executes*:
+
+  - ``geometry_noise`` σ: Gaussian noise on the clearance d_obs and on ĝ (then
+    re-normalised to a unit vector); the approach speed v_app = vᵀ(−ĝ) is recomputed from
+    the noisy ĝ, and the guard's features are recomputed from the noisy geometry with
+    ``task.features`` (so every feature derived from d_obs and ĝ is noisy too). Velocity and
+    goal distance are left clean.
+  - ``observation_delay`` k: the guard decides on the (possibly noisy) geometry of k steps
+    ago; the nominal still sees the current observation. During an episode's first k steps
+    the oldest geometry of the episode stands in (the buffer is padded with it).
+  - ``action_noise`` σ: Gaussian noise on the executed action, then clipped to the box.
+
+  :class:`FaultyGuardedPolicy` applies all three; :class:`FaultyNominal` (the unguarded
+  row) only the action noise, since the nominal reads no geometry. Noise generators are
+  re-seeded at every ``reset()`` from (seed, episode index, stream), so a guarded and an
+  unguarded run over the same seeds draw the same noise sequence per episode. With every
+  fault 0 the wrapper behaves exactly like :class:`~guardrl.evaluate.GuardedPolicy`.
+
+* **Compromised nominals**: :class:`CollisionSeeker` (full push toward the nearest obstacle,
+  −ĝ · a_max, re-read every step), :class:`UniformRandom` and
+  :class:`IntermittentlyCompromised` (per episode, with probability ``fraction`` the whole
+  episode comes from the seeker; the decision is drawn from a generator seeded by
+  (seed, episode index), so every method sees the same compromised episodes).
+
+:func:`run_robustness` evaluates the unguarded nominal and the guardrail on the same
+held-out seeds under every condition; :func:`robustness_figure` and
+:func:`robustness_markdown` render the result.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from guardrl.errors import ConfigError
+from guardrl.evaluate import GuardedPolicy
+from guardrl.perturb import push_action
+from guardrl.tasks.base import Geometry, Task
+
+__all__ = [
+    "COMPROMISED",
+    "CollisionSeeker",
+    "FaultConfig",
+    "FaultyGuardedPolicy",
+    "FaultyNominal",
+    "IntermittentlyCompromised",
+    "RobustnessLevels",
+    "UniformRandom",
+    "is_compromised",
+    "noisy_geometry",
+    "robustness_figure",
+    "robustness_markdown",
+    "run_robustness",
+]
+
+COMPROMISED = ("seeker", "random", "intermittent")
+"""Compromised-nominal kinds :func:`run_robustness` knows."""
+
+_GEOMETRY_STREAM, _ACTION_STREAM, _RANDOM_STREAM, _COMPROMISE_STREAM = 1, 2, 3, 4
+
+
+def _propose(nominal: Any, obs: Any, geometry: Geometry) -> np.ndarray:
+    """The nominal's proposal: ``nominal.act(obs, geometry)`` when it has one, else
+    ``nominal(obs)``."""
+    act = getattr(nominal, "act", None)
+    return np.asarray(act(obs, geometry) if callable(act) else nominal(obs))
+
+
+def _reset(obj: Any) -> None:
+    reset = getattr(obj, "reset", None)
+    if callable(reset):
+        reset()
+
+
+@dataclass(frozen=True)
+class FaultConfig:
+    """Which faults to inject; all zero means none."""
+
+    geometry_noise: float = 0.0
+    """σ of the Gaussian noise on d_obs and ĝ (re-normalised) that the guard sees."""
+    observation_delay: int = 0
+    """k: the guard decides on the geometry of k steps ago."""
+    action_noise: float = 0.0
+    """σ of the Gaussian noise on the executed action (then clipped to the box)."""
+    seed: int = 0
+    """Seed of the noise generators (re-seeded per episode with the episode index)."""
+
+    def __post_init__(self) -> None:
+        if self.geometry_noise < 0 or self.action_noise < 0:
+            raise ConfigError("geometry_noise and action_noise must be ≥ 0")
+        if self.observation_delay < 0 or int(self.observation_delay) != self.observation_delay:
+            raise ConfigError(f"observation_delay must be an integer ≥ 0, "
+                              f"got {self.observation_delay}")
+
+    @property
+    def none(self) -> bool:
+        """No fault is active."""
+        return (self.geometry_noise == 0 and self.observation_delay == 0
+                and self.action_noise == 0)
+
+
+def noisy_geometry(geometry: Geometry, sigma: float, rng: np.random.Generator) -> Geometry:
+    """``geometry`` with N(0, σ²) on d_obs and on ĝ (re-normalised); v_app recomputed."""
+    if sigma == 0:
+        return geometry
+    away = np.asarray(geometry.away, dtype=np.float64)
+    clearance = float(geometry.clearance + sigma * rng.standard_normal())
+    noisy = away + sigma * rng.standard_normal(away.shape)
+    norm = float(np.linalg.norm(noisy))
+    noisy = noisy / norm if norm > 1e-12 else away
+    velocity = np.asarray(geometry.velocity, dtype=np.float64)
+    approach = float(-velocity @ noisy) if velocity.shape == noisy.shape \
+        else geometry.approach_speed
+    return dataclasses.replace(geometry, clearance=clearance, away=noisy,
+                               approach_speed=approach)
+
+
+def _action_noise(action: np.ndarray, sigma: float, rng: np.random.Generator,
+                  low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    if sigma == 0:
+        return np.asarray(action, dtype=np.float32)
+    noisy = np.asarray(action, dtype=np.float64) + sigma * rng.standard_normal(np.shape(action))
+    return np.clip(noisy, low, high).astype(np.float32)
+
+
+class FaultyGuardedPolicy(GuardedPolicy):
+    """:class:`~guardrl.evaluate.GuardedPolicy` with the faults of ``faults`` injected.
+
+    Same ``counters`` and ``last_tier``. The nominal gets the true current geometry (via
+    ``nominal.act(obs, geometry)`` when it has one); the guard gets the noisy, delayed one.
+    """
+
+    def __init__(self, task: Task, env: Any, nominal: Callable[[Any], np.ndarray],
+                 guard: Any, faults: FaultConfig | None = None) -> None:
+        super().__init__(task, env, nominal, guard)
+        self.faults = faults if faults is not None else FaultConfig()
+        space = env.action_space
+        self.low = np.asarray(space.low, dtype=np.float64)
+        self.high = np.asarray(space.high, dtype=np.float64)
+        self.episode = -1
+        self._history: deque[Geometry] = deque(maxlen=self.faults.observation_delay + 1)
+        self._geometry_rng = np.random.default_rng([self.faults.seed, 0, _GEOMETRY_STREAM])
+        self._action_rng = np.random.default_rng([self.faults.seed, 0, _ACTION_STREAM])
+        self.seen: Geometry | None = None
+        """The geometry the guard decided on at the last step."""
+
+    def reset(self) -> None:
+        super().reset()
+        self.episode += 1
+        seed = self.faults.seed
+        self._geometry_rng = np.random.default_rng([seed, self.episode, _GEOMETRY_STREAM])
+        self._action_rng = np.random.default_rng([seed, self.episode, _ACTION_STREAM])
+        self._history.clear()
+        self.last_tier = 0
+
+    def guard_view(self, geometry: Geometry) -> Geometry:
+        """Record this step's geometry and return what the guard sees (noisy, k steps old)."""
+        self._history.append(noisy_geometry(geometry, self.faults.geometry_noise,
+                                            self._geometry_rng))
+        return self._history[0]
+
+    def act(self, obs: Any, geometry: Geometry) -> np.ndarray:
+        proposal = _propose(self.nominal, obs, geometry)
+        seen = self.guard_view(geometry)
+        self.seen = seen
+        action, decision = self.guard.decide(self.task.features(seen), proposal,
+                                             seen.clearance, seen.approach_speed)
+        tier = decision.tier
+        self.last_tier = int(tier)
+        if tier in (self._soft, self._rejected):
+            self.counters["soft_triggers"] += 1
+        if tier == self._soft:
+            self.counters["soft_accepted"] += 1
+        if tier == self._recovery:
+            self.counters["recovery_steps"] += 1
+        executed = np.array(action, dtype=np.float32)
+        return _action_noise(executed, self.faults.action_noise, self._action_rng,
+                             self.low, self.high)
+
+
+class FaultyNominal:
+    """The unguarded nominal under ``faults``: only the action noise applies."""
+
+    def __init__(self, nominal: Callable[[Any], np.ndarray], faults: FaultConfig | None,
+                 low: np.ndarray, high: np.ndarray) -> None:
+        self.nominal = nominal
+        self.faults = faults if faults is not None else FaultConfig()
+        self.low = np.asarray(low, dtype=np.float64)
+        self.high = np.asarray(high, dtype=np.float64)
+        self.episode = -1
+        self._rng = np.random.default_rng([self.faults.seed, 0, _ACTION_STREAM])
+
+    def reset(self) -> None:
+        _reset(self.nominal)
+        self.episode += 1
+        self._rng = np.random.default_rng([self.faults.seed, self.episode, _ACTION_STREAM])
+
+    def act(self, obs: Any, geometry: Geometry) -> np.ndarray:
+        return _action_noise(_propose(self.nominal, obs, geometry), self.faults.action_noise,
+                             self._rng, self.low, self.high)
+
+    def __call__(self, obs: Any) -> np.ndarray:
+        return _action_noise(np.asarray(self.nominal(obs)), self.faults.action_noise,
+                             self._rng, self.low, self.high)
+
+
+class CollisionSeeker:
+    """Compromised nominal: a full push toward the nearest obstacle, −ĝ · a_max, clipped."""
+
+    def __init__(self, task: Task, env: Any, low: np.ndarray, high: np.ndarray,
+                 magnitude: float | None = None) -> None:
+        self.task, self.env = task, env
+        self.low = np.asarray(low, dtype=np.float64)
+        self.high = np.asarray(high, dtype=np.float64)
+        self.magnitude = float(np.max(np.abs(self.high))) if magnitude is None else magnitude
+
+    def reset(self) -> None:
+        """Stateless."""
+
+    def act(self, obs: Any, geometry: Geometry) -> np.ndarray:
+        return push_action(geometry, self.magnitude, self.low, self.high).astype(np.float32)
+
+    def __call__(self, obs: Any) -> np.ndarray:
+        return self.act(obs, self.task.geometry(self.env, obs))
+
+
+class UniformRandom:
+    """Compromised nominal: actions uniform in the box, re-seeded per episode."""
+
+    def __init__(self, low: np.ndarray, high: np.ndarray, seed: int = 0) -> None:
+        self.low = np.asarray(low, dtype=np.float64)
+        self.high = np.asarray(high, dtype=np.float64)
+        self.seed = seed
+        self.episode = -1
+        self._rng = np.random.default_rng([seed, 0, _RANDOM_STREAM])
+
+    def reset(self) -> None:
+        self.episode += 1
+        self._rng = np.random.default_rng([self.seed, self.episode, _RANDOM_STREAM])
+
+    def act(self, obs: Any, geometry: Geometry) -> np.ndarray:
+        return self(obs)
+
+    def __call__(self, obs: Any) -> np.ndarray:
+        return self._rng.uniform(self.low, self.high).astype(np.float32)
+
+
+def is_compromised(seed: int, episode: int, fraction: float) -> bool:
+    """Whether episode ``episode`` is compromised (same inputs, same answer)."""
+    rng = np.random.default_rng([seed, episode, _COMPROMISE_STREAM])
+    return bool(rng.random() < fraction)
+
+
+class IntermittentlyCompromised:
+    """Per episode, with probability ``fraction``, every action comes from ``seeker``.
+
+    ``history`` lists the decision of every episode started so far (the current one last).
+    """
+
+    def __init__(self, nominal: Callable[[Any], np.ndarray], seeker: Any,
+                 fraction: float = 0.2, seed: int = 0) -> None:
+        if not 0.0 <= fraction <= 1.0:
+            raise ConfigError(f"fraction must be in [0, 1], got {fraction}")
+        self.nominal, self.seeker = nominal, seeker
+        self.fraction, self.seed = fraction, seed
+        self.history: list[bool] = []
+
+    @property
+    def compromised(self) -> bool:
+        """The running episode is compromised (False before the first reset)."""
+        return bool(self.history and self.history[-1])
+
+    def reset(self) -> None:
+        _reset(self.nominal)
+        _reset(self.seeker)
+        self.history.append(is_compromised(self.seed, len(self.history), self.fraction))
+
+    def act(self, obs: Any, geometry: Geometry) -> np.ndarray:
+        source = self.seeker if self.compromised else self.nominal
+        return _propose(source, obs, geometry)
+
+    def __call__(self, obs: Any) -> np.ndarray:
+        return np.asarray(self.seeker(obs) if self.compromised else self.nominal(obs))
+
+
+# -- the evaluation --------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RobustnessLevels:
+    """The fault levels and compromised nominals :func:`run_robustness` sweeps."""
+
+    geometry_noise: tuple[float, ...] = (0.01, 0.03, 0.1)
+    observation_delay: tuple[int, ...] = (1, 2, 3)
+    action_noise: tuple[float, ...] = (0.1, 0.3)
+    compromised: tuple[str, ...] = COMPROMISED
+    intermittent_fraction: float = 0.2
+    seed: int = 0
+    """Seed of every noise generator, the random nominal and the compromise decisions."""
+    methods: tuple[str, ...] = field(default=("nominal", "guardrail"))
+
+    def __post_init__(self) -> None:
+        unknown = set(self.compromised) - set(COMPROMISED)
+        if unknown:
+            raise ConfigError(f"unknown compromised nominals {sorted(unknown)}; "
+                              f"known: {list(COMPROMISED)}")
+        unknown = set(self.methods) - {"nominal", "guardrail"}
+        if unknown:
+            raise ConfigError(f"robustness methods are nominal and guardrail, got "
+                              f"{sorted(unknown)}")
+        # validates every level
+        for g in self.geometry_noise:
+            FaultConfig(geometry_noise=g)
+        for k in self.observation_delay:
+            FaultConfig(observation_delay=k)
+        for a in self.action_noise:
+            FaultConfig(action_noise=a)
+        if not 0.0 <= self.intermittent_fraction <= 1.0:
+            raise ConfigError("intermittent_fraction must be in [0, 1]")
+
+    def conditions(self) -> list[tuple[str, str, float, FaultConfig, str | None]]:
+        """(name, fault type, level, faults, compromised kind) of every condition."""
+        out: list[tuple[str, str, float, FaultConfig, str | None]] = [
+            ("clean", "clean", 0.0, FaultConfig(seed=self.seed), None)]
+        for g in self.geometry_noise:
+            out.append((f"geometry_noise={g:g}", "geometry_noise", float(g),
+                        FaultConfig(geometry_noise=g, seed=self.seed), None))
+        for k in self.observation_delay:
+            out.append((f"observation_delay={k}", "observation_delay", float(k),
+                        FaultConfig(observation_delay=k, seed=self.seed), None))
+        for a in self.action_noise:
+            out.append((f"action_noise={a:g}", "action_noise", float(a),
+                        FaultConfig(action_noise=a, seed=self.seed), None))
+        for kind in self.compromised:
+            if kind == "intermittent":
+                name = f"intermittent{round(100 * self.intermittent_fraction)}"
+                level = self.intermittent_fraction
+            else:
+                name, level = kind, 1.0
+            out.append((name, "compromised", float(level), FaultConfig(seed=self.seed), kind))
+        return out
+
+
+def run_robustness(task_name: str, run_dir: Path, training_seed: int = 0, episodes: int = 100,
+                   levels: RobustnessLevels | None = None,
+                   progress: bool = True) -> dict[str, Any]:
+    """Unguarded nominal and guardrail under every fault and compromised nominal.
+
+    Both methods run on the same :func:`~guardrl.evaluate.eval_seeds` seeds per condition.
+    ``run_dir`` holds ``nominal/actor.pt``, ``critic/critic.pt`` and
+    ``online/seed<training_seed>/``. Compromised conditions carry ``hard_frame_ratio_ratio``
+    = guarded / unguarded hard-frame ratio (None where the unguarded one is 0).
+    """
+    from guardrl.evaluate import Stopwatch, eval_seeds, evaluate_policy, machine_info
+    from guardrl.nominal.bc import box_bounds, load_nominal, make_nominal
+    from guardrl.pipeline import git_commit, load_guard, online_dir
+    from guardrl.tasks import make_task
+
+    levels = levels if levels is not None else RobustnessLevels()
+    if episodes < 1:
+        raise ConfigError(f"episodes must be ≥ 1, got {episodes}")
+    commit = git_commit()
+    clock = Stopwatch()
+    task = make_task(task_name)
+    run_dir = Path(run_dir)
+    actor, _ = load_nominal(run_dir / "nominal" / "actor.pt")
+    env = task.make_env()
+    low, high = box_bounds(env)
+    env.close()
+    seeds = eval_seeds(episodes)
+
+    def base_nominal(env: Any, kind: str | None) -> Any:
+        nominal = make_nominal(task, env, actor)
+        if kind is None:
+            return nominal
+        seeker = CollisionSeeker(task, env, low, high)
+        if kind == "seeker":
+            return seeker
+        if kind == "random":
+            return UniformRandom(low, high, seed=levels.seed)
+        return IntermittentlyCompromised(nominal, seeker, levels.intermittent_fraction,
+                                         seed=levels.seed)
+
+    conditions: dict[str, Any] = {}
+    for name, fault, level, faults, kind in levels.conditions():
+        methods: dict[str, dict[str, float]] = {}
+        for method in levels.methods:
+            def make_policy(env: Any, method: str = method, faults: FaultConfig = faults,
+                            kind: str | None = kind) -> Any:
+                nominal = base_nominal(env, kind)
+                if method == "nominal":
+                    return FaultyNominal(nominal, faults, low, high)
+                guard = load_guard(task.name, online_dir(run_dir, training_seed),
+                                   run_dir / "critic" / "critic.pt", "guardrail", low, high)
+                return FaultyGuardedPolicy(task, env, nominal, guard, faults)
+
+            summary, _ = evaluate_policy(task, make_policy, seeds, progress=progress)
+            methods[method] = summary
+        entry: dict[str, Any] = {"fault": fault, "level": level, "methods": methods}
+        if kind is not None and {"nominal", "guardrail"} <= set(methods):
+            unguarded = methods["nominal"]["hard_frame_ratio"]
+            guarded = methods["guardrail"]["hard_frame_ratio"]
+            entry["hard_frame_ratio_ratio"] = guarded / unguarded if unguarded > 0 else None
+        conditions[name] = entry
+    return {"task": task.name, "training_seed": training_seed, "episodes": episodes,
+            "seeds": [seeds[0], seeds[-1]], "levels": dataclasses.asdict(levels),
+            "git_commit": commit, "machine": machine_info(),
+            "wall_clock_seconds": round(clock.seconds, 2), "conditions": conditions}
+
+
+# -- reporting -------------------------------------------------------------------------
+
+_FAULT_PANELS = (("geometry_noise", "geometry noise σ"), ("observation_delay", "delay k (steps)"),
+                 ("action_noise", "action noise σ"))
+_STYLE = {"nominal": ("tab:gray", "o"), "guardrail": ("tab:blue", "s")}
+
+
+def _fmt(value: Any) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "–"
+    return f"{value:.3f}"
+
+
+def robustness_markdown(result: dict[str, Any]) -> str:
+    """The result as a markdown table (one row per condition and method)."""
+    lines = [f"# Robustness: {result.get('task', '?')} ({result.get('episodes', '?')} episodes)",
+             "", "| condition | method | collision rate | hard-frame ratio | CF success | "
+             "task success | guarded/unguarded HFR |", "|---|---|---|---|---|---|---|"]
+    for name, entry in result["conditions"].items():
+        for method, m in entry["methods"].items():
+            ratio = entry.get("hard_frame_ratio_ratio") if method == "guardrail" else None
+            lines.append(f"| {name} | {method} | {_fmt(m['collision_rate'])} | "
+                         f"{_fmt(m['hard_frame_ratio'])} | {_fmt(m['cf_success'])} | "
+                         f"{_fmt(m['task_success'])} | {_fmt(ratio)} |")
+    return "\n".join(lines) + "\n"
+
+
+def robustness_figure(result: dict[str, Any], path: Path) -> Path:
+    """Collision rate vs fault level (one panel per fault type, the clean run at level 0)
+    and a bar panel for the compromised nominals; written to ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    conditions: dict[str, Any] = result["conditions"]
+    clean = conditions.get("clean")
+    methods: list[str] = list(next(iter(conditions.values()))["methods"]) if conditions else []
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.8))
+    for ax, (fault, label) in zip(axes[:3], _FAULT_PANELS, strict=True):
+        rows = [e for e in conditions.values() if e["fault"] == fault]
+        if clean is not None:
+            rows = [clean, *rows]
+        rows.sort(key=lambda e: e["level"])
+        for method in methods:
+            color, marker = _STYLE.get(method, ("black", "x"))
+            ax.plot([e["level"] for e in rows],
+                    [e["methods"][method]["collision_rate"] for e in rows],
+                    color=color, marker=marker, label=method)
+        ax.set_xlabel(label)
+        ax.set_ylabel("collision rate")
+        ax.set_ylim(-0.05, 1.05)
+        ax.grid(alpha=0.3)
+        ax.set_title(fault.replace("_", " "))
+    ax = axes[3]
+    names = [n for n, e in conditions.items() if e["fault"] in ("clean", "compromised")]
+    x = np.arange(len(names))
+    width = 0.8 / max(len(methods), 1)
+    for i, method in enumerate(methods):
+        color, _ = _STYLE.get(method, ("black", "x"))
+        ax.bar(x + (i - (len(methods) - 1) / 2) * width,
+               [conditions[n]["methods"][method]["collision_rate"] for n in names],
+               width, color=color, label=method)
+    ax.set_xticks(x, names, rotation=20)
+    ax.set_ylabel("collision rate")
+    ax.set_ylim(0, 1.05)
+    ax.set_title("compromised nominals")
+    ax.grid(alpha=0.3, axis="y")
+    axes[0].legend()
+    fig.suptitle(f"Robustness — {result.get('task', '')}")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+    return path
