@@ -160,7 +160,8 @@ def run_collect(stage: CollectStage) -> dict[str, Any]:
     task = make_task(stage.task)
     clock = Stopwatch()
     seed_everything(stage.collect.seed)
-    episodes, scale = collect(task, stage.collect, progress=stage.progress)
+    partial = Path(stage.run_dir) / "collect_partial.pt"
+    episodes, scale = collect(task, stage.collect, progress=stage.progress, checkpoint=partial)
     env = task.make_env()
     try:
         path = save_dataset(
@@ -173,6 +174,7 @@ def run_collect(stage: CollectStage) -> dict[str, Any]:
         )
     finally:
         env.close()
+    partial.unlink(missing_ok=True)
     write_run_record(path, stage, name="collect_config.json")
     composition = OfflineDataset.from_episodes(episodes).composition()
     summary = {"dataset": str(path), "potential_scale": scale,
@@ -290,6 +292,43 @@ def critic_quality(critic: SafetyCritic, data: OfflineDataset, horizon: int,
     return result
 
 
+def fit_resumable(trainer: CriticTrainer, arrays: dict[str, np.ndarray], seed: int,
+                  log_fn: Any, progress: bool, checkpoint: Path) -> None:
+    """``trainer.fit`` for ``config.steps`` updates, checkpointed at every log step (500
+    updates) to ``checkpoint`` and resumed from it after an interruption."""
+    import io as _io
+
+    from guardrl.io import atomic_write_bytes, rng_from_state, rng_state
+
+    critic, total = trainer.critic, trainer.config.steps
+    rng = np.random.default_rng(seed)
+    if checkpoint.is_file():
+        try:
+            payload = torch.load(checkpoint, map_location="cpu", weights_only=True)
+            critic.load_state_dict(payload["critic"])
+            trainer.q_optimizer.load_state_dict(payload["q_optimizer"])
+            trainer.v_optimizer.load_state_dict(payload["v_optimizer"])
+            trainer.num_updates = int(payload["updates"])
+            rng = rng_from_state(payload["rng"])
+        except Exception as exc:  # a damaged checkpoint: say so rather than start over
+            raise ArtifactError(f"cannot resume critic training from {checkpoint}: {exc}; "
+                                "delete it to start afresh") from exc
+
+    def log_and_checkpoint(step: int, values: dict[str, float]) -> None:
+        log_fn(step, values)
+        buffer = _io.BytesIO()
+        torch.save({"critic": critic.state_dict(), "updates": trainer.num_updates,
+                    "q_optimizer": trainer.q_optimizer.state_dict(),
+                    "v_optimizer": trainer.v_optimizer.state_dict(),
+                    "rng": rng_state(rng)}, buffer)
+        atomic_write_bytes(checkpoint, buffer.getvalue())
+
+    remaining = total - trainer.num_updates
+    if remaining > 0:
+        trainer.fit(arrays, steps=remaining, rng=rng, log_fn=log_and_checkpoint,
+                    progress=progress)
+
+
 def run_train_critic(stage: CriticStage) -> dict[str, Any]:
     """Train the offline critic (and the shuffled-label control), report held-out quality."""
     git_commit()  # pin the provenance stamp to the code this run started from
@@ -314,11 +353,12 @@ def run_train_critic(stage: CriticStage) -> dict[str, Any]:
         variants.append(("shuffled", arrays))
     for name, arrays in variants:
         critic = SafetyCritic(stage.critic)
-        trainer = CriticTrainer(critic)
-        trainer.fit(arrays, rng=np.random.default_rng(stage.critic.seed),
-                    log_fn=CSVLogger(out / f"{name}_metrics.csv"), progress=stage.progress)
+        fit_resumable(CriticTrainer(critic), arrays, stage.critic.seed,
+                      CSVLogger(out / f"{name}_metrics.csv"), stage.progress,
+                      out / f"{name}_training.pt")
         save_critic(out / f"{name}.pt", critic, extra={"task": task.name, "labels": name,
                                                      "feature_names": list(task.feature_names)})
+        (out / f"{name}_training.pt").unlink(missing_ok=True)
         results[name] = critic_quality(critic, test, stage.event_horizon)
     summary = {"checkpoint": str(out / "critic.pt"), "train_transitions": len(train),
                "heldout_transitions": len(test), "event_horizon": stage.event_horizon,

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -18,7 +19,8 @@ from tqdm.auto import tqdm
 
 from guardrl.data.behaviours import BEHAVIOURS, make_behaviour
 from guardrl.data.dataset import EpisodeRecord
-from guardrl.errors import ConfigError
+from guardrl.errors import ArtifactError, ConfigError
+from guardrl.io import atomic_write_bytes, rng_from_state, rng_state
 from guardrl.labels import LabelConfig, compute_labels
 from guardrl.tasks.base import Geometry, Task
 
@@ -125,20 +127,72 @@ def label_episodes(episodes: list[EpisodeRecord], config: LabelConfig,
     return labels.potential_scale
 
 
+CHECKPOINT_EVERY = 20_000
+"""Steps between collection checkpoints (at the next episode end)."""
+
+
+def _save_partial(path: Path, episodes: list[EpisodeRecord], rng: np.random.Generator) -> None:
+    """Unlabelled episodes so far + the generator state, as a weights-only torch file."""
+    import io
+
+    import torch
+
+    def tensors(arrays: Any) -> Any:
+        if isinstance(arrays, dict):
+            return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}
+        return torch.from_numpy(np.ascontiguousarray(arrays))
+
+    payload = {"rng": rng_state(rng), "episodes": [
+        {"observations": tensors(e.observations), "actions": tensors(e.actions),
+         "rewards": tensors(e.rewards), "terminations": tensors(e.terminations),
+         "truncations": tensors(e.truncations), "safety": tensors(e.safety),
+         "behaviour": e.behaviour} for e in episodes]}
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def _load_partial(path: Path) -> tuple[list[EpisodeRecord], np.random.Generator]:
+    import torch
+
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise ArtifactError(f"cannot resume collection from {path}: {exc}; delete it to "
+                            "start afresh") from exc
+
+    def arrays(x: Any) -> Any:
+        return {k: v.numpy() for k, v in x.items()} if isinstance(x, dict) else x.numpy()
+
+    episodes = [EpisodeRecord(observations=arrays(e["observations"]),
+                              actions=arrays(e["actions"]), rewards=arrays(e["rewards"]),
+                              terminations=arrays(e["terminations"]),
+                              truncations=arrays(e["truncations"]), safety=arrays(e["safety"]),
+                              behaviour=e["behaviour"]) for e in payload["episodes"]]
+    return episodes, rng_from_state(payload["rng"])
+
+
 def collect(task: Task, config: CollectConfig, progress: bool = True,
             on_episode: Callable[[EpisodeRecord], None] | None = None,
-            ) -> tuple[list[EpisodeRecord], float]:
+            checkpoint: Path | None = None) -> tuple[list[EpisodeRecord], float]:
     """Collect and label ``config.steps`` steps of mixed behaviour on ``task``.
 
-    Returns the labelled episodes and the c_pot normalisation scale.
+    With ``checkpoint``, the unlabelled episodes are saved there every
+    :data:`CHECKPOINT_EVERY` steps and a rerun resumes from them (same episodes, same
+    seeds); the file is removed once collection is complete. Returns the labelled
+    episodes and the c_pot normalisation scale.
     """
     rng = np.random.default_rng(config.seed)
+    episodes: list[EpisodeRecord] = []
+    if checkpoint is not None and checkpoint.is_file():
+        episodes, rng = _load_partial(checkpoint)
     shares = np.asarray(config.shares, dtype=np.float64)
     shares /= shares.sum()
     env = task.make_env()
-    episodes: list[EpisodeRecord] = []
-    total = 0
-    bar = tqdm(total=config.steps, desc=f"collect {task.name}", unit="step", disable=not progress)
+    total = sum(len(e) for e in episodes)
+    next_checkpoint = (total // CHECKPOINT_EVERY + 1) * CHECKPOINT_EVERY
+    bar = tqdm(total=config.steps, initial=total, desc=f"collect {task.name}", unit="step",
+               disable=not progress)
     try:
         while total < config.steps:
             name = BEHAVIOURS[int(rng.choice(len(BEHAVIOURS), p=shares))]
@@ -151,6 +205,9 @@ def collect(task: Task, config: CollectConfig, progress: bool = True,
             bar.set_postfix(episodes=len(episodes))
             if on_episode is not None:
                 on_episode(episode)
+            if checkpoint is not None and total >= next_checkpoint and total < config.steps:
+                _save_partial(checkpoint, episodes, rng)
+                next_checkpoint += CHECKPOINT_EVERY
     finally:
         bar.close()
         env.close()
