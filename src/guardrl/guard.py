@@ -154,6 +154,16 @@ class GuardConfig:
     """Allow emergency Recovery (False: the Soft-only variant)."""
     seed: int = 0
     """Seed of the guard's own candidate generator; >= 0."""
+    on_invalid: str = "raise"
+    """What :meth:`Guardrail.decide` does with invalid input: NaN/inf or wrong-shaped
+    features/clearance/approach, or a nominal action that is NaN or outside the action box
+    beyond :data:`BOX_TOLERANCE`. ``"raise"`` (default): :class:`InvalidInputError` saying
+    what was expected and what came. ``"stop"``: execute the zero-effort action, the
+    action-box midpoint clipped into the box. ``"recovery"``: execute the Recovery Actor's
+    action on a sanitised input (non-finite features set to 0, an invalid nominal replaced by
+    the box midpoint); ``"stop"`` when there is no actor or the features cannot be
+    sanitised (wrong shape). Both fail-safes record tier ``invalid`` and the message in
+    :attr:`Decision.invalid_reason`. :meth:`Guardrail.decide_batch` always raises."""
 
     def __post_init__(self) -> None:
         self.validate()
@@ -203,6 +213,11 @@ class GuardConfig:
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"GuardConfig.{name} must be a bool, got {getattr(self, name)!r}")
         _cfg_int("seed", self.seed, minimum=0)
+        if not isinstance(self.on_invalid, str) or self.on_invalid not in _ON_INVALID:
+            raise ConfigError(
+                f"GuardConfig.on_invalid must be one of {', '.join(map(repr, _ON_INVALID))}, "
+                f"got {self.on_invalid!r}"
+            )
 
     def variant(self, name: str) -> GuardConfig:
         """Copy switched to a thesis variant: ``full``, ``soft-only`` or ``recovery-only``."""
@@ -218,6 +233,10 @@ class GuardConfig:
             )
         soft, rec = switches[key]
         return dataclasses.replace(self, soft_correction=soft, recovery=rec)
+
+
+_ON_INVALID = ("raise", "stop", "recovery")
+"""Allowed values of :attr:`GuardConfig.on_invalid`."""
 
 
 def _cfg_int(name: str, value: object, minimum: int) -> None:
@@ -259,10 +278,13 @@ class Tier(IntEnum):
     SOFT = 2
     SOFT_REJECTED = 3
     RECOVERY = 4
+    INVALID = 5
+    """Fail-safe action for invalid input (:attr:`GuardConfig.on_invalid`)."""
 
     @property
     def label(self) -> str:
-        """Lower-case name: ``nominal``, ``gated``, ``soft``, ``soft_rejected``, ``recovery``."""
+        """Lower-case name: ``nominal``, ``gated``, ``soft``, ``soft_rejected``, ``recovery``,
+        ``invalid``."""
         return self.name.lower()
 
 
@@ -301,14 +323,19 @@ class Decision:
     """Wall time of the :meth:`Guardrail.decide` call (``time.perf_counter``)."""
     lock_steps: int
     """Steps the Recovery lock has lasted including this one; 0 when no lock holds."""
+    invalid_reason: str = ""
+    """Tier ``invalid`` only: the :class:`InvalidInputError` message; '' for valid input."""
 
     def copy(self) -> Decision:
         """An independent copy."""
         return dataclasses.replace(self)
 
     def as_dict(self) -> dict[str, Any]:
-        """Plain JSON-like dict; the tier as its label, the triggers as ``c1``/``c2``/``c3``."""
-        return {
+        """Plain JSON-like dict; the tier as its label, the triggers as ``c1``/``c2``/``c3``.
+
+        ``invalid_reason`` is included only when it is non-empty (tier ``invalid``).
+        """
+        out = {
             "tier": self.tier.label,
             "hard_risk_before": self.hard_risk_before,
             "soft_cost_before": self.soft_cost_before,
@@ -320,6 +347,9 @@ class Decision:
             "seconds": self.seconds,
             "lock_steps": self.lock_steps,
         }
+        if self.invalid_reason:
+            out["invalid_reason"] = self.invalid_reason
+        return out
 
 
 class RecoveryLock:
@@ -1229,17 +1259,24 @@ class Guardrail:
         """Decide the executed action for one environment (uses and updates :attr:`lock`).
 
         Runs the cascade of :meth:`decide_batch` with B = 1. Returns a fresh float32 action
-        (A,) and its :class:`Decision`. Raises :class:`InvalidInputError` on bad inputs.
+        (A,) and its :class:`Decision`. Bad inputs raise :class:`InvalidInputError` or get
+        the fail-safe action of :attr:`GuardConfig.on_invalid` (tier ``invalid``; the lock
+        and the candidate generator are left untouched).
         """
         t0 = time.perf_counter()
         f, a = self.feature_dim, self.action_dim
         phi = np.asarray(features)
         nom = np.asarray(nominal_action)
-        check_finite("features", phi, (f,))
-        check_finite("nominal_action", nom, (a,))
-        self._check_box(nom)
-        clr = _scalar("clearance", clearance)
-        app = _scalar("approach_speed", approach_speed)
+        try:
+            check_finite("features", phi, (f,))
+            check_finite("nominal_action", nom, (a,))
+            self._check_box(nom)
+            clr = _scalar("clearance", clearance)
+            app = _scalar("approach_speed", approach_speed)
+        except InvalidInputError as exc:
+            if self.config.on_invalid == "raise":
+                raise
+            return self._decide_invalid(phi, nom, str(exc), t0)
         self._phi[0] = phi
         self._nom[0] = nom
         self._clr[0] = clr
@@ -1263,6 +1300,56 @@ class Guardrail:
         decision.seconds = time.perf_counter() - t0
         return action, decision
 
+    def _fail_safe_action(self, phi: np.ndarray, nom: np.ndarray) -> np.ndarray:
+        """The :attr:`GuardConfig.on_invalid` action (float32, in the box) for bad input."""
+        low, high = self._low32, self._high32
+        stop = np.clip((self.action_low + self.action_high) / 2, low, high).astype(_F32)
+        if self.config.on_invalid != "recovery" or self.recovery is None:
+            return stop
+        try:
+            p = np.asarray(phi, dtype=np.float64)
+            n = np.asarray(nom, dtype=np.float64)
+        except (TypeError, ValueError):
+            return stop
+        if p.shape != (self.feature_dim,):
+            return stop
+        p = np.where(np.isfinite(p), p, 0.0).astype(_F32)
+        tol = BOX_TOLERANCE
+        if (
+            n.shape != (self.action_dim,)
+            or not np.all(np.isfinite(n))
+            or np.any((n < self.action_low - tol) | (n > self.action_high + tol))
+        ):
+            n32 = stop.copy()
+        else:
+            n32 = np.clip(n, low, high).astype(_F32)
+        out = np.empty((1, self.action_dim), dtype=_F32)
+        self.recovery._act(p[None, :], n32[None, :], out)
+        np.clip(out, low, high, out=out)
+        return out[0] if np.all(np.isfinite(out)) else stop
+
+    def _decide_invalid(
+        self, phi: np.ndarray, nom: np.ndarray, reason: str, t0: float
+    ) -> tuple[np.ndarray, Decision]:
+        """Fail-safe branch of :meth:`decide` (``on_invalid`` is ``stop`` or ``recovery``)."""
+        nan = math.nan
+        decision = Decision(
+            tier=Tier.INVALID,
+            hard_risk_before=nan,
+            soft_cost_before=nan,
+            hard_risk_after=nan,
+            soft_cost_after=nan,
+            disagreement=nan,
+            triggers=Triggers(False, False, False),
+            accepted=False,
+            seconds=0.0,
+            lock_steps=0,
+            invalid_reason=reason,
+        )
+        action = self._fail_safe_action(phi, nom)
+        decision.seconds = time.perf_counter() - t0
+        return action, decision
+
     def decide_batch(
         self,
         features: np.ndarray,
@@ -1279,7 +1366,9 @@ class Guardrail:
         per-env lock of vectorised environments and is updated in place. Candidates are drawn
         from the guard's generator state by state, in row order, so B calls of
         :meth:`decide` draw the same numbers. Returns fresh float32 actions (B, A) and int64
-        tier codes (B,) (see :class:`Tier`); :meth:`last_records` has the details.
+        tier codes (B,) (see :class:`Tier`); :meth:`last_records` has the details. Bad inputs
+        always raise :class:`InvalidInputError` here (:attr:`GuardConfig.on_invalid` applies
+        to :meth:`decide` only).
         """
         phi = np.asarray(features)
         nom = np.asarray(nominal)
