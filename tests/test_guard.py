@@ -144,8 +144,9 @@ def random_critic(seed: int, hidden_layers: int = 2, gain: float = 1.0) -> Safet
 
 
 def test_tier_codes_and_labels() -> None:
-    assert [t.label for t in Tier] == ["nominal", "gated", "soft", "soft_rejected", "recovery"]
-    assert len({int(t) for t in Tier}) == 5
+    assert [t.label for t in Tier] == ["nominal", "gated", "soft", "soft_rejected", "recovery",
+                                       "invalid"]
+    assert len({int(t) for t in Tier}) == 6
     assert Tier(int(Tier.SOFT)) is Tier.SOFT
 
 
@@ -808,3 +809,9 @@ def test_time_decisions_reports_each_tier() -> None:
     for v in stats.values():
         assert 0.0 < v["median_us"] <= v["p99_us"]
     assert stats["soft"]["median_us"] > stats["gated"]["median_us"]
+
+
+def test_trace_codes_do_not_collide() -> None:
+    from guardrl.perturb import FORCED_TIER
+
+    assert FORCED_TIER not in {int(t) for t in Tier}

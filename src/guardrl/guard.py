@@ -278,8 +278,9 @@ class Tier(IntEnum):
     SOFT = 2
     SOFT_REJECTED = 3
     RECOVERY = 4
-    INVALID = 5
-    """Fail-safe action for invalid input (:attr:`GuardConfig.on_invalid`)."""
+    INVALID = 6
+    """Fail-safe action for invalid input (:attr:`GuardConfig.on_invalid`). (5 is taken by
+    :data:`guardrl.perturb.FORCED_TIER`, the forced steps of the perturbation test.)"""
 
     @property
     def label(self) -> str:

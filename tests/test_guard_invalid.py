@@ -1,0 +1,144 @@
+"""Fail-safe handling of invalid input by the runtime guard (``GuardConfig.on_invalid``),
+on the committed PointMaze demo artifacts."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from guardrl import pipeline
+from guardrl.errors import ConfigError, InvalidInputError
+from guardrl.guard import GuardConfig, Guardrail, Tier
+
+LOW, HIGH = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+ROOT = pipeline.ARTIFACTS / "pointmaze-medium"
+MODES = ("raise", "stop", "recovery")
+
+# A valid state close to an obstacle and approaching it (exercises the critic).
+FEATURES = np.array([1.0, 0.0, -0.8, 0.1, 0.8, 3.0, 0.3], dtype=np.float32)
+NOMINAL = np.array([-0.6, 0.2], dtype=np.float32)
+CLEARANCE, APPROACH = 0.15, 0.8
+
+BAD = {
+    "nan features": (np.array([np.nan, *FEATURES[1:]], dtype=np.float32), NOMINAL,
+                     "features", "finite"),
+    "wrong-shape features": (FEATURES[:5], NOMINAL, "features", "shape"),
+    "nan nominal": (FEATURES, np.array([np.nan, 0.0], dtype=np.float32),
+                    "nominal_action", "finite"),
+    "out-of-box nominal": (FEATURES, np.array([1.5, 0.0], dtype=np.float32),
+                           "nominal action", "action box"),
+}
+
+
+@pytest.fixture(scope="module")
+def base() -> Guardrail:
+    return pipeline.load_guard("pointmaze-medium", ROOT / "online" / "seed0",
+                               ROOT / "critic" / "critic.pt", "guardrail", LOW, HIGH)
+
+
+def with_mode(guard: Guardrail, mode: str) -> Guardrail:
+    """The same critic/reference/Recovery objects under ``on_invalid=mode``, fresh state."""
+    cfg = dataclasses.replace(guard.config, on_invalid=mode)
+    return Guardrail(guard.critic, cfg, LOW, HIGH, recovery=guard.recovery,
+                     reference=guard.reference)
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_raise_mode_raises_an_informative_error(base: Guardrail, case: str) -> None:
+    phi, nom, name, what = BAD[case]
+    guard = with_mode(base, "raise")
+    with pytest.raises(InvalidInputError) as info:
+        guard.decide(phi, nom, CLEARANCE, APPROACH)
+    msg = str(info.value)
+    assert name in msg and what in msg and "expected" in msg and "got" in msg
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_stop_mode_executes_zero_effort(base: Guardrail, case: str) -> None:
+    phi, nom, name, _ = BAD[case]
+    guard = with_mode(base, "stop")
+    action, d = guard.decide(phi, nom, CLEARANCE, APPROACH)
+    assert action.dtype == np.float32 and action.shape == (2,)
+    np.testing.assert_array_equal(action, np.zeros(2, dtype=np.float32))
+    assert d.tier is Tier.INVALID and d.tier.label == "invalid"
+    assert name in d.invalid_reason
+    with pytest.raises(InvalidInputError) as info:
+        with_mode(base, "raise").decide(phi, nom, CLEARANCE, APPROACH)
+    assert d.invalid_reason == str(info.value)
+    assert d.as_dict()["invalid_reason"] == d.invalid_reason
+    assert not d.accepted and d.lock_steps == 0 and np.isnan(d.hard_risk_before)
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_recovery_mode_executes_a_finite_in_box_action(base: Guardrail, case: str) -> None:
+    phi, nom, _, _ = BAD[case]
+    guard = with_mode(base, "recovery")
+    action, d = guard.decide(phi, nom, CLEARANCE, APPROACH)
+    assert action.shape == (2,) and np.all(np.isfinite(action))
+    assert np.all(action >= LOW) and np.all(action <= HIGH)
+    assert d.tier is Tier.INVALID and d.invalid_reason
+
+
+def test_recovery_mode_uses_the_actor_on_sanitised_input(base: Guardrail) -> None:
+    guard = with_mode(base, "recovery")
+    assert guard.recovery is not None
+    phi = FEATURES.copy()
+    phi[0] = np.inf
+    action, _ = guard.decide(phi, np.array([np.nan, 0.0]), CLEARANCE, APPROACH)
+    clean = FEATURES.copy()
+    clean[0] = 0.0
+    np.testing.assert_allclose(action, guard.recovery(clean, np.zeros(2)), atol=1e-6)
+
+
+def test_recovery_mode_without_actor_falls_back_to_stop(base: Guardrail) -> None:
+    cfg = dataclasses.replace(base.config, on_invalid="recovery").variant("soft-only")
+    guard = Guardrail(base.critic, cfg, LOW, HIGH, reference=base.reference)
+    phi, nom, _, _ = BAD["nan features"]
+    action, d = guard.decide(phi, nom, CLEARANCE, APPROACH)
+    np.testing.assert_array_equal(action, np.zeros(2, dtype=np.float32))
+    assert d.tier is Tier.INVALID
+
+
+def test_stop_is_the_clipped_box_midpoint(base: Guardrail) -> None:
+    low, high = np.array([0.2, -1.0]), np.array([1.0, 0.0])
+    cfg = dataclasses.replace(base.config, on_invalid="stop")
+    guard = Guardrail(base.critic, cfg, low, high, recovery=base.recovery,
+                      reference=base.reference)
+    action, _ = guard.decide(FEATURES, np.array([np.nan, 0.0]), CLEARANCE, APPROACH)
+    np.testing.assert_allclose(action, [0.6, -0.5], atol=1e-7)
+
+
+def test_invalid_scalars_use_the_fail_safe(base: Guardrail) -> None:
+    for clearance, approach in ((np.nan, APPROACH), (CLEARANCE, np.inf), (CLEARANCE, [1, 2])):
+        action, d = with_mode(base, "stop").decide(FEATURES, NOMINAL, clearance, approach)
+        np.testing.assert_array_equal(action, np.zeros(2, dtype=np.float32))
+        assert d.tier is Tier.INVALID and d.invalid_reason
+
+
+def test_valid_input_is_decided_identically_in_every_mode(base: Guardrail) -> None:
+    rng = np.random.default_rng(0)
+    guards = {mode: with_mode(base, mode) for mode in MODES}
+    for _ in range(40):
+        phi = FEATURES + rng.normal(0.0, 0.2, FEATURES.shape).astype(np.float32)
+        nom = rng.uniform(-1.0, 1.0, 2).astype(np.float32)
+        clearance, approach = float(rng.uniform(0.0, 0.5)), float(rng.uniform(-0.5, 1.0))
+        results = {m: g.decide(phi, nom, clearance, approach) for m, g in guards.items()}
+        ref_action, ref_d = results["raise"]
+        assert ref_d.tier is not Tier.INVALID and ref_d.invalid_reason == ""
+        for action, d in results.values():
+            np.testing.assert_array_equal(action, ref_action)
+            assert d.tier is ref_d.tier and d.invalid_reason == ""
+
+
+def test_decide_batch_keeps_raising(base: Guardrail) -> None:
+    guard = with_mode(base, "stop")
+    with pytest.raises(InvalidInputError):
+        guard.decide_batch(np.full((1, 7), np.nan), NOMINAL[None], np.ones(1), np.ones(1))
+
+
+@pytest.mark.parametrize("bad", ["Stop", "ignore", "", None, 1])
+def test_bad_on_invalid_is_a_config_error(bad: object) -> None:
+    with pytest.raises(ConfigError, match="on_invalid.*'raise', 'stop', 'recovery'"):
+        GuardConfig(on_invalid=bad)  # type: ignore[arg-type]
