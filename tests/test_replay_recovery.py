@@ -126,3 +126,19 @@ def test_csv_logger_widens_its_header_when_new_metrics_appear(tmp_path: Path) ->
     rows = list(csv.DictReader((tmp_path / "m.csv").open()))
     assert [r["step"] for r in rows] == ["1", "2", "3"]
     assert rows[0]["losses/q"] == "" and rows[2]["losses/q"] == "0.25"
+
+
+def test_csv_logger_continues_a_resumed_run_and_rewinds_a_restarted_one(tmp_path: Path) -> None:
+    import csv
+
+    from guardrl.logger import CSVLogger
+
+    first = CSVLogger(tmp_path / "m.csv")
+    for step in (1, 2, 3):
+        first(step, {"losses/q": float(step)})
+    resumed = CSVLogger(tmp_path / "m.csv")  # a rerun after an interruption at step 3
+    resumed(2, {"losses/q": 20.0})  # it resumed from a checkpoint at step 1
+    resumed(4, {"losses/q": 40.0})
+    rows = list(csv.DictReader((tmp_path / "m.csv").open()))
+    assert [(r["step"], r["losses/q"]) for r in rows] == [("1", "1.0"), ("2", "20.0"),
+                                                        ("4", "40.0")]
