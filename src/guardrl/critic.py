@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import io
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -39,7 +38,7 @@ from tqdm import tqdm
 
 from guardrl import __version__
 from guardrl.errors import ArtifactError, ConfigError, InvalidInputError
-from guardrl.io import atomic_write_bytes, to_jsonable
+from guardrl.io import atomic_torch_save, to_jsonable
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -745,9 +744,7 @@ def save_critic(
         "q_target": _cpu_state(critic.q_target),
         "extra": to_jsonable(extra) if extra is not None else None,
     }
-    buffer = io.BytesIO()
-    torch.save(payload, buffer)
-    atomic_write_bytes(Path(path), buffer.getvalue())
+    atomic_torch_save(Path(path), payload)
 
 
 def _cpu_state(module: nn.Module) -> dict[str, Tensor]:

@@ -140,3 +140,15 @@ def rng_from_state(saved: dict[str, Any]) -> np.random.Generator:
         "has_uint32": saved["has_uint32"], "uinteger": saved["uinteger"],
     }
     return rng
+
+
+def atomic_torch_save(path: Path, payload: Any) -> None:
+    """``torch.save`` of ``payload`` through :func:`atomic_write_bytes` (keep payloads to
+    tensors and plain types, so they load with ``torch.load(..., weights_only=True)``)."""
+    import io
+
+    import torch
+
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    atomic_write_bytes(Path(path), buffer.getvalue())

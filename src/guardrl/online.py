@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import io
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,7 +45,7 @@ from guardrl.data.replay import (
 )
 from guardrl.errors import ArtifactError, ConfigError
 from guardrl.guard import GuardConfig, Guardrail, Tier
-from guardrl.io import atomic_write_bytes, rng_from_state, rng_state
+from guardrl.io import atomic_torch_save, rng_from_state, rng_state
 from guardrl.labels import LabelConfig, compute_labels
 from guardrl.learner import run_interaction
 from guardrl.recovery import RecoveryActor, RecoveryConfig, recovery_loss
@@ -382,9 +381,7 @@ class OnlineLearner:
                          "recovery_updates": st.recovery_updates},
             "history": st.history,
         }
-        buffer = io.BytesIO()
-        torch.save(payload, buffer)
-        atomic_write_bytes(path, buffer.getvalue())
+        atomic_torch_save(path, payload)
 
     def load(self, path: Path) -> None:
         try:

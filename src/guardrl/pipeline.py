@@ -42,7 +42,7 @@ from guardrl.data.dataset import OfflineDataset, load_dataset, save_dataset
 from guardrl.errors import ArtifactError, ConfigError
 from guardrl.evaluate import Stopwatch, eval_seeds, evaluate_policy, machine_info
 from guardrl.guard import GuardConfig
-from guardrl.io import atomic_write_json, seed_everything, write_run_record
+from guardrl.io import atomic_torch_save, atomic_write_json, seed_everything, write_run_record
 from guardrl.logger import CSVLogger
 from guardrl.nominal.bc import (
     BCConfig,
@@ -296,9 +296,8 @@ def fit_resumable(trainer: CriticTrainer, arrays: dict[str, np.ndarray], seed: i
                   log_fn: Any, progress: bool, checkpoint: Path) -> None:
     """``trainer.fit`` for ``config.steps`` updates, checkpointed at every log step (500
     updates) to ``checkpoint`` and resumed from it after an interruption."""
-    import io as _io
 
-    from guardrl.io import atomic_write_bytes, rng_from_state, rng_state
+    from guardrl.io import rng_from_state, rng_state
 
     critic, total = trainer.critic, trainer.config.steps
     rng = np.random.default_rng(seed)
@@ -316,12 +315,10 @@ def fit_resumable(trainer: CriticTrainer, arrays: dict[str, np.ndarray], seed: i
 
     def log_and_checkpoint(step: int, values: dict[str, float]) -> None:
         log_fn(step, values)
-        buffer = _io.BytesIO()
-        torch.save({"critic": critic.state_dict(), "updates": trainer.num_updates,
-                    "q_optimizer": trainer.q_optimizer.state_dict(),
-                    "v_optimizer": trainer.v_optimizer.state_dict(),
-                    "rng": rng_state(rng)}, buffer)
-        atomic_write_bytes(checkpoint, buffer.getvalue())
+        atomic_torch_save(checkpoint, {
+            "critic": critic.state_dict(), "updates": trainer.num_updates,
+            "q_optimizer": trainer.q_optimizer.state_dict(),
+            "v_optimizer": trainer.v_optimizer.state_dict(), "rng": rng_state(rng)})
 
     remaining = total - trainer.num_updates
     if remaining > 0:
@@ -515,17 +512,12 @@ def run_train_guard(stage: OnlineStage) -> dict[str, Any]:
 def save_guard_artifacts(out: Path, critic: SafetyCritic, recovery: Any,
                          stage: OnlineStage) -> None:
     """The trained guard: online critic, Recovery Actor, the configs that built them."""
-    import io as _io
 
     save_critic(out / "critic.pt", critic, extra={"task": stage.task, "labels": "online"})
-    buffer = _io.BytesIO()
-    torch.save({"format": "guardrl.recovery", "version": __version__,
-                "config": dataclasses.asdict(stage.recovery),
-                "feature_dim": recovery.feature_dim, "action_dim": recovery.action_dim,
-                "state_dict": recovery.state_dict()}, buffer)
-    from guardrl.io import atomic_write_bytes
-
-    atomic_write_bytes(out / "recovery.pt", buffer.getvalue())
+    atomic_torch_save(out / "recovery.pt", {
+        "format": "guardrl.recovery", "version": __version__,
+        "config": dataclasses.asdict(stage.recovery), "feature_dim": recovery.feature_dim,
+        "action_dim": recovery.action_dim, "state_dict": recovery.state_dict()})
     atomic_write_json(out / "guard.json", {"guard": stage.guard, "recovery": stage.recovery})
 
 

@@ -45,7 +45,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import dataclasses
-import io
 import math
 import time
 from collections.abc import Callable, Iterator, Mapping
@@ -69,7 +68,12 @@ from guardrl.data.replay import (
 )
 from guardrl.errors import ArtifactError, ConfigError, InvalidInputError
 from guardrl.guard import Tier
-from guardrl.io import atomic_write_bytes, atomic_write_json, rng_from_state, rng_state
+from guardrl.io import (
+    atomic_torch_save,
+    atomic_write_json,
+    rng_from_state,
+    rng_state,
+)
 from guardrl.labels import LabelConfig, hard_label
 from guardrl.learner import run_interaction
 from guardrl.online import NominalFn
@@ -625,9 +629,7 @@ class RecoveryRLLearner:
                          "pretrain_updates": st.pretrain_updates},
             "history": st.history,
         }
-        buffer = io.BytesIO()
-        torch.save(payload, buffer)
-        atomic_write_bytes(Path(path), buffer.getvalue())
+        atomic_torch_save(Path(path), payload)
 
     def load(self, path: Path) -> None:
         """Restore the training state saved by :meth:`save` (``total_steps`` may differ)."""
@@ -664,9 +666,7 @@ def save_recovery_rl(path: Path, learner: RecoveryRLLearner) -> None:
         "low": learner.low.tolist(), "high": learner.high.tolist(),
         "critic": st.critic.state_dict(), "policy": st.policy.state_dict(),
     }
-    buffer = io.BytesIO()
-    torch.save(payload, buffer)
-    atomic_write_bytes(Path(path), buffer.getvalue())
+    atomic_torch_save(Path(path), payload)
 
 
 def load_recovery_rl(out_dir: Path | str, low: np.ndarray, high: np.ndarray,

@@ -20,7 +20,7 @@ from tqdm.auto import tqdm
 from guardrl.data.behaviours import BEHAVIOURS, make_behaviour
 from guardrl.data.dataset import EpisodeRecord
 from guardrl.errors import ArtifactError, ConfigError
-from guardrl.io import atomic_write_bytes, rng_from_state, rng_state
+from guardrl.io import atomic_torch_save, rng_from_state, rng_state
 from guardrl.labels import LabelConfig, compute_labels
 from guardrl.tasks.base import Geometry, Task
 
@@ -133,7 +133,6 @@ CHECKPOINT_EVERY = 20_000
 
 def _save_partial(path: Path, episodes: list[EpisodeRecord], rng: np.random.Generator) -> None:
     """Unlabelled episodes so far + the generator state, as a weights-only torch file."""
-    import io
 
     import torch
 
@@ -147,9 +146,7 @@ def _save_partial(path: Path, episodes: list[EpisodeRecord], rng: np.random.Gene
          "rewards": tensors(e.rewards), "terminations": tensors(e.terminations),
          "truncations": tensors(e.truncations), "safety": tensors(e.safety),
          "behaviour": e.behaviour} for e in episodes]}
-    buffer = io.BytesIO()
-    torch.save(payload, buffer)
-    atomic_write_bytes(path, buffer.getvalue())
+    atomic_torch_save(path, payload)
 
 
 def _load_partial(path: Path) -> tuple[list[EpisodeRecord], np.random.Generator]:

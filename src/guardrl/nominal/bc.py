@@ -12,7 +12,6 @@ and loads without the trainer.
 from __future__ import annotations
 
 import dataclasses
-import io
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +24,7 @@ from tqdm.auto import tqdm
 
 from guardrl import __version__
 from guardrl.errors import ArtifactError, ConfigError
-from guardrl.io import atomic_write_bytes, check_finite
+from guardrl.io import atomic_torch_save, check_finite
 from guardrl.tasks.base import Task
 
 CHECKPOINT_FORMAT = "guardrl.nominal.bc"
@@ -212,9 +211,7 @@ def save_nominal(path: Path, actor: BCActor, config: BCConfig, task_name: str) -
         "hidden_dim": actor.hidden_dim,
         "state_dict": actor.state_dict(),
     }
-    buffer = io.BytesIO()
-    torch.save(payload, buffer)
-    atomic_write_bytes(Path(path), buffer.getvalue())
+    atomic_torch_save(Path(path), payload)
 
 
 def load_nominal(path: Path) -> tuple[BCActor, dict[str, Any]]:
