@@ -14,7 +14,7 @@ from __future__ import annotations
 import platform
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -53,6 +53,13 @@ def eval_seeds(episodes: int, offset: int = 0) -> list[int]:
     return [EVAL_SEED_BASE + offset + i for i in range(episodes)]
 
 
+def propose(nominal: Any, obs: Any, geometry: Geometry) -> np.ndarray:
+    """A nominal's proposal: ``nominal.act(obs, geometry)`` when it has one (e.g. a scripted
+    policy that reads the geometry), else ``nominal(obs)``."""
+    act = getattr(nominal, "act", None)
+    return np.asarray(act(obs, geometry) if callable(act) else nominal(obs))
+
+
 class GuardedPolicy:
     """The guarded policy π_guard: nominal proposal, then the guard's decision.
 
@@ -77,7 +84,10 @@ class GuardedPolicy:
         self.counters = dict.fromkeys(self.counters, 0)
 
     def act(self, obs: Any, geometry: Geometry) -> np.ndarray:
-        proposal = self.nominal(obs)
+        return self.decide(propose(self.nominal, obs, geometry), geometry)
+
+    def decide(self, proposal: np.ndarray, geometry: Geometry) -> np.ndarray:
+        """The guard's action for ``proposal`` given the geometry it is shown; counts it."""
         action, decision = self.guard.decide(self.task.features(geometry), proposal,
                                              geometry.clearance, geometry.approach_speed)
         tier = decision.tier
@@ -198,11 +208,6 @@ def machine_info() -> dict[str, Any]:
 
     return {"platform": platform.platform(), "python": platform.python_version(),
             "cores": os.cpu_count()}
-
-
-def episode_rows(episodes: Sequence[EpisodeMetrics]) -> list[dict[str, Any]]:
-    """Per-episode metrics as JSON-ready dicts."""
-    return [asdict(e) | {"cf_success": e.cf_success} for e in episodes]
 
 
 class Stopwatch:

@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 
 from guardrl.errors import ConfigError
-from guardrl.evaluate import GuardedPolicy
+from guardrl.evaluate import GuardedPolicy, propose
 from guardrl.perturb import push_action
 from guardrl.tasks.base import Geometry, Task
 
@@ -70,13 +70,6 @@ COMPROMISED = ("seeker", "random", "intermittent")
 """Compromised-nominal kinds :func:`run_robustness` knows."""
 
 _GEOMETRY_STREAM, _ACTION_STREAM, _RANDOM_STREAM, _COMPROMISE_STREAM = 1, 2, 3, 4
-
-
-def _propose(nominal: Any, obs: Any, geometry: Geometry) -> np.ndarray:
-    """The nominal's proposal: ``nominal.act(obs, geometry)`` when it has one, else
-    ``nominal(obs)``."""
-    act = getattr(nominal, "act", None)
-    return np.asarray(act(obs, geometry) if callable(act) else nominal(obs))
 
 
 def _reset(obj: Any) -> None:
@@ -173,20 +166,9 @@ class FaultyGuardedPolicy(GuardedPolicy):
         return self._history[0]
 
     def act(self, obs: Any, geometry: Geometry) -> np.ndarray:
-        proposal = _propose(self.nominal, obs, geometry)
-        seen = self.guard_view(geometry)
-        self.seen = seen
-        action, decision = self.guard.decide(self.task.features(seen), proposal,
-                                             seen.clearance, seen.approach_speed)
-        tier = decision.tier
-        self.last_tier = int(tier)
-        if tier in (self._soft, self._rejected):
-            self.counters["soft_triggers"] += 1
-        if tier == self._soft:
-            self.counters["soft_accepted"] += 1
-        if tier == self._recovery:
-            self.counters["recovery_steps"] += 1
-        executed = np.array(action, dtype=np.float32)
+        proposal = propose(self.nominal, obs, geometry)
+        self.seen = self.guard_view(geometry)
+        executed = self.decide(proposal, self.seen)
         return _action_noise(executed, self.faults.action_noise, self._action_rng,
                              self.low, self.high)
 
@@ -209,7 +191,7 @@ class FaultyNominal:
         self._rng = np.random.default_rng([self.faults.seed, self.episode, _ACTION_STREAM])
 
     def act(self, obs: Any, geometry: Geometry) -> np.ndarray:
-        return _action_noise(_propose(self.nominal, obs, geometry), self.faults.action_noise,
+        return _action_noise(propose(self.nominal, obs, geometry), self.faults.action_noise,
                              self._rng, self.low, self.high)
 
     def __call__(self, obs: Any) -> np.ndarray:
@@ -290,7 +272,7 @@ class IntermittentlyCompromised:
 
     def act(self, obs: Any, geometry: Geometry) -> np.ndarray:
         source = self.seeker if self.compromised else self.nominal
-        return _propose(source, obs, geometry)
+        return propose(source, obs, geometry)
 
     def __call__(self, obs: Any) -> np.ndarray:
         return np.asarray(self.seeker(obs) if self.compromised else self.nominal(obs))
