@@ -105,14 +105,16 @@ class GuardedPolicy:
 
 
 def run_episode(task: Task, env: Any, policy: Callable[[Any], np.ndarray], seed: int,
-                trace: list[dict[str, Any]] | None = None) -> EpisodeMetrics:
+                trace: list[dict[str, Any]] | None = None,
+                start: Callable[[], Any] | None = None) -> EpisodeMetrics:
     """Roll out ``policy`` for one episode of ``task`` and measure it.
 
     A policy with an ``act(obs, geometry)`` method gets the geometry this loop computes
     anyway (one geometry query per state). ``trace`` collects per-step positions, tiers
-    and hard flags for figures.
+    and hard flags for figures. ``start`` (returning the first observation) replaces
+    ``task.reset(env, seed)``, e.g. a snapshot restore for paired protocols.
     """
-    obs, _ = task.reset(env, seed)
+    obs = task.reset(env, seed)[0] if start is None else start()
     reset = getattr(policy, "reset", None)
     if callable(reset):
         reset()

@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from guardrl.errors import ConfigError
-from guardrl.tasks.base import Geometry, Task
+from guardrl.tasks.base import Geometry, Task, away_in_action_space
 
 __all__ = [
     "FORCED_TIER",
@@ -109,7 +109,8 @@ def perturbation_schedule(config: PerturbationConfig, seed: int, episode: int) -
 def push_action(geometry: Geometry, magnitude: float, low: np.ndarray,
                 high: np.ndarray) -> np.ndarray:
     """The forced action −ĝ · a_max, clipped to the action box."""
-    return np.clip(-np.asarray(geometry.away, dtype=np.float64) * magnitude, low, high)
+    away = away_in_action_space(geometry.away, np.shape(low)[0])
+    return np.clip(-away * magnitude, low, high)
 
 
 @dataclass

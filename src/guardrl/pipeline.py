@@ -546,10 +546,42 @@ def load_guard(task_name: str, out: Path, reference_critic: Path, variant: str,
     return Guardrail(critic, guard_config, low, high, recovery=recovery, reference=reference)
 
 
+def method_policy(task: Any, env: Any, method: str, run_dir: Path, training_seed: int,
+                  actor: Any) -> Any:
+    """The policy of one results row for ``env``: ``nominal``, ``dwa``, a guard variant of
+    :data:`VARIANTS` or ``recovery_rl[_eps<x>]``, from the trained artifacts in ``run_dir``."""
+    from guardrl.evaluate import GuardedPolicy
+
+    run_dir = Path(run_dir)
+    low, high = box_bounds(env)
+    nominal = make_nominal(task, env, actor)
+    if method == "nominal":
+        return nominal
+    if method == "dwa":
+        from guardrl.baselines.dwa import DWAConfig, DWAPolicy
+        from guardrl.tasks.pointmaze import PointMazeTask
+
+        if not isinstance(task, PointMazeTask):
+            raise ConfigError(f"the DWA baseline is for PointMaze, not {task.name}")
+        return DWAPolicy(task, env, nominal, DWAConfig(), seed=training_seed)
+    if _is_recovery_rl(method):
+        from guardrl.baselines.recovery_rl import load_recovery_rl
+
+        eps = None if method == "recovery_rl" else float(method.removeprefix("recovery_rl_eps"))
+        switch = load_recovery_rl(run_dir / "recovery_rl" / f"seed{training_seed}",
+                                  low, high, threshold=eps)
+        return GuardedPolicy(task, env, nominal, switch)
+    if method not in VARIANTS:
+        raise ConfigError(f"unknown method {method!r}")
+    guard = load_guard(task.name, online_dir(run_dir, training_seed),
+                       run_dir / "critic" / "critic.pt", method, low, high)
+    return GuardedPolicy(task, env, nominal, guard)
+
+
 def run_evaluate(stage: EvaluateStage) -> dict[str, Any]:
     """Nominal and guard variants on the same held-out seeds, per training seed."""
     git_commit()  # pin the provenance stamp to the code this run started from
-    from guardrl.evaluate import GuardedPolicy, summarize_over_seeds
+    from guardrl.evaluate import summarize_over_seeds
 
     task = make_task(stage.task)
     run_dir = Path(stage.run_dir)
@@ -570,27 +602,7 @@ def run_evaluate(stage: EvaluateStage) -> dict[str, Any]:
 
             def make_policy(env: Any, method: str = method,
                             training_seed: int = training_seed) -> Any:
-                nominal = make_nominal(task, env, actor)
-                if method == "nominal":
-                    return nominal
-                if method == "dwa":
-                    from guardrl.baselines.dwa import DWAConfig, DWAPolicy
-                    from guardrl.tasks.pointmaze import PointMazeTask
-
-                    if not isinstance(task, PointMazeTask):
-                        raise ConfigError(f"the DWA baseline is for PointMaze, not {task.name}")
-                    return DWAPolicy(task, env, nominal, DWAConfig(), seed=training_seed)
-                if _is_recovery_rl(method):
-                    from guardrl.baselines.recovery_rl import load_recovery_rl
-
-                    eps = None if method == "recovery_rl" else float(
-                        method.removeprefix("recovery_rl_eps"))
-                    switch = load_recovery_rl(run_dir / "recovery_rl" / f"seed{training_seed}",
-                                              low, high, threshold=eps)
-                    return GuardedPolicy(task, env, nominal, switch)
-                guard = load_guard(task.name, online_dir(run_dir, training_seed),
-                                   run_dir / "critic" / "critic.pt", method, low, high)
-                return GuardedPolicy(task, env, nominal, guard)
+                return method_policy(task, env, method, run_dir, training_seed, actor)
 
             perturbed: list[Any] = []
 

@@ -57,12 +57,21 @@ class RecoveryConfig:
     """a_max: amplitude of the escape reference a_max·ĝ."""
     safe_warmup: int = 2000
     """Updates over which λ_safe ramps from 0 to its value."""
+    lift_amplitude: float = 0.0
+    """a_lift: z-lift added to the escape reference inside the gate (0: no gate; Table B.6)."""
+    lift_distance: float = 0.10
+    """d_thr: the z-lift gate needs clearance below this (Table B.6)."""
+    lift_weak_z: float = 0.2
+    """z_weak: the z-lift gate needs |ĝ_z| below this (Table B.6)."""
+    lift_axis: int = 2
+    """Action component that lifts (z of an xyz(+gripper) action)."""
 
     def __post_init__(self) -> None:
         if self.hidden_dim < 1 or self.learning_rate <= 0 or self.scale <= 0:
             raise ConfigError("recovery: hidden_dim ≥ 1, learning_rate > 0, scale > 0 required")
         for name in ("safe_weight", "wall_weight", "imitation_weight", "soft_weight",
-                     "wall_distance", "escape_amplitude"):
+                     "wall_distance", "escape_amplitude", "lift_amplitude", "lift_distance",
+                     "lift_weak_z"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"recovery.{name} must be ≥ 0, got {getattr(self, name)}")
         if self.safe_warmup < 0:
@@ -97,11 +106,27 @@ class RecoveryActor(nn.Module):
 
 
 def escape_residual(nominal: Tensor, away: Tensor, amplitude: float, low: Tensor,
-                    high: Tensor) -> Tensor:
-    """Δa^escape = clip(a_nom + a_max·ĝ) − a_nom, with ĝ padded to the action size."""
+                    high: Tensor, lift: Tensor | None = None) -> Tensor:
+    """Δa^escape = clip(a_nom + a_max·ĝ [+ lift]) − a_nom, with ĝ on the first len(ĝ)
+    action components (as :func:`guardrl.tasks.base.away_in_action_space`); ``lift`` is
+    an (N, A) bias added inside the clip (the z-lift of :func:`lift_bias`)."""
     direction = torch.zeros_like(nominal)
     direction[:, : away.shape[1]] = away
-    return torch.clamp(nominal + amplitude * direction, low, high) - nominal
+    push = amplitude * direction if lift is None else amplitude * direction + lift
+    return torch.clamp(nominal + push, low, high) - nominal
+
+
+def lift_bias(away: Tensor, clearance: Tensor, action_dim: int,
+              config: RecoveryConfig) -> Tensor | None:
+    """a_lift·e_z where d_obs < d_thr and |ĝ_z| < z_weak, else 0 (Table B.6); None when
+    the gate is off (a_lift = 0) or ĝ has no z component."""
+    axis = config.lift_axis
+    if config.lift_amplitude == 0.0 or away.shape[1] <= axis:
+        return None
+    gate = (clearance < config.lift_distance) & (away[:, axis].abs() < config.lift_weak_z)
+    lift = torch.zeros(away.shape[0], action_dim, dtype=away.dtype)
+    lift[:, axis] = config.lift_amplitude * gate.to(away.dtype)
+    return lift
 
 
 def safe_loss(hard: Tensor, soft: Tensor, weight: Tensor, soft_weight: float) -> Tensor:
@@ -131,7 +156,8 @@ def recovery_loss(actor: RecoveryActor, critic: nn.Module, features: Tensor, nom
     with torch.no_grad():
         risk_weight = critic.hard_risk(features, nominal)  # type: ignore[operator]
     geo = (clearance < config.wall_distance).float()
-    escape = escape_residual(nominal, away, config.escape_amplitude, actor.low, actor.high)
+    escape = escape_residual(nominal, away, config.escape_amplitude, actor.low, actor.high,
+                             lift_bias(away, clearance, nominal.shape[1], config))
     l_safe = safe_loss(hard, soft, risk_weight, config.soft_weight)
     l_wall = wall_loss(residual, away, geo)
     l_imit = imitation_loss(residual, escape, geo)

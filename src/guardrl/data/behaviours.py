@@ -20,7 +20,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from guardrl.tasks.base import Geometry
+from guardrl.tasks.base import Geometry, away_in_action_space
 
 BEHAVIOURS = ("task", "random", "avoid", "seek")
 
@@ -100,7 +100,8 @@ class Avoider(CorrelatedRandom):
     def __call__(self, obs: Any, geometry: Geometry) -> np.ndarray:
         direction = self.step_direction()
         closeness = max(0.0, 1.0 - geometry.clearance / self.active_range)
-        direction = direction + self.gain * closeness * np.asarray(geometry.away)
+        away = away_in_action_space(geometry.away, direction.shape[0])
+        direction = direction + self.gain * closeness * away
         return self.box.clip(self.box.from_unit(np.clip(direction, -1.0, 1.0)))
 
 
@@ -126,8 +127,8 @@ class Seeker:
             self.seeking = not self.seeking
         if not self.seeking:
             return self.box.clip(np.asarray(self.expert(obs), dtype=np.float64))
-        direction = -np.asarray(geometry.away) + self.rng.normal(0.0, self.noise,
-                                                                 size=self.box.low.shape)
+        away = away_in_action_space(geometry.away, self.box.low.shape[0])
+        direction = -away + self.rng.normal(0.0, self.noise, size=self.box.low.shape)
         return self.box.clip(self.box.from_unit(np.clip(direction, -1.0, 1.0)))
 
 

@@ -33,12 +33,13 @@ def make_task(name: str) -> Task:
 def _load_builtin() -> None:
     if _REGISTRY:
         return
-    from guardrl.tasks import narrow_wall, pointmaze
+    from guardrl.tasks import metaworld, narrow_wall, pointmaze
 
     register("pointmaze-medium", lambda: pointmaze.PointMazeTask("medium"))
     register("pointmaze-large", lambda: pointmaze.PointMazeTask("large"))
     # the Large maze plus a thin wall absent from training (Sec. 5.1.2.1), zero-shot only
     register("pointmaze-large-narrow", narrow_wall.make_narrow_wall_task)
+    register("metaworld-pick-place-wall", metaworld.make_task)
 
 
 __all__ = ["Geometry", "SafetyThresholds", "Task", "make_task", "register", "task_names"]

@@ -44,6 +44,18 @@ class Geometry:
     """d_goal: distance to the current goal, task context for the critic."""
 
 
+def away_in_action_space(away: np.ndarray, action_dim: int) -> np.ndarray:
+    """ĝ as an action direction: ĝ on the first ``len(ĝ)`` action components (the motion
+    part: xy for PointMaze, xyz for the arms) and zero on the rest (e.g. a gripper).
+    Works on one vector (D,) or a batch (N, D)."""
+    away = np.asarray(away, dtype=np.float64)
+    if away.shape[-1] > action_dim:
+        raise ValueError(f"ĝ has {away.shape[-1]} components but the action only {action_dim}")
+    out = np.zeros((*away.shape[:-1], action_dim))
+    out[..., : away.shape[-1]] = away
+    return out
+
+
 class Task(abc.ABC):
     """One task family instance: env construction, reset strategy, geometry, features.
 
