@@ -6,4 +6,25 @@ dual-head safety critic estimates Q_H and Q_S; a frozen nominal policy proposes
 actions that the guardrail keeps, corrects or replaces.
 """
 
+from __future__ import annotations
+
+import os
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from guardrl.bundle import BundledGuardrail
+
 __version__ = "0.1.0"
+
+__all__ = ["__version__", "load"]
+
+
+def load(path: str | os.PathLike[str], task: Any = None, max_batch: int = 256) -> BundledGuardrail:
+    """Rebuild a guard from a bundle file (:func:`guardrl.bundle.load`; no training code).
+
+    ``task`` (an adapter or a registered task name), when given, is checked against the
+    bundle's feature spec. Returns a :class:`guardrl.bundle.BundledGuardrail`.
+    """
+    from guardrl.bundle import load as _load
+
+    return _load(path, task=task, max_batch=max_batch)

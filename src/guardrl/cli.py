@@ -12,6 +12,7 @@
     guardrl robustness TASK               sensor/actuator faults, compromised nominals
     guardrl reproduce TASK                every stage, data to figures, resumable
     guardrl export-demo TASK              copy a trained guard into artifacts/ for the demo
+    guardrl export TASK [--onnx DIR]      one-file guard bundle (+ ONNX critic and Recovery)
     guardrl demo                          Nominal vs Guardrail from the committed artifacts
 
 Each stage starts from the task's preset (:mod:`guardrl.presets`); any config field can
@@ -154,6 +155,35 @@ def _export_demo(task: str, args: list[str]) -> None:
     print(tyro.cli(command, args=args, prog=f"guardrl export-demo {task}"))
 
 
+def _export(task: str, args: list[str]) -> None:
+    import tyro
+
+    from guardrl.presets import RUNS
+
+    def command(run_dir: Path | None = None, training_seed: int = 0, variant: str = "guardrail",
+                out: Path | None = None, onnx: Path | None = None) -> dict[str, str]:
+        """Write a trained guard as one bundle file (load it with guardrl.load(path)).
+
+        Args:
+            run_dir: run folder with online/seed<k>/ and critic/critic.pt (default runs/TASK).
+            training_seed: which online run to export.
+            variant: guardrail, soft_only or recovery_only.
+            out: bundle path (default RUN_DIR/guard.guardrl).
+            onnx: also write the critic(s) and the Recovery Actor as ONNX files into this folder.
+        """
+        from guardrl.bundle import export_run
+
+        path = export_run(task, run_dir or RUNS / task, training_seed, variant, out)
+        written = {"bundle": str(path)}
+        if onnx is not None:
+            from guardrl.onnx_export import export_onnx
+
+            written.update({k: str(v) for k, v in export_onnx(path, onnx).items()})
+        return written
+
+    _print(tyro.cli(command, args=args, prog=f"guardrl export {task}"))
+
+
 def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] in ("-h", "--help", "help"):
@@ -170,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
             _demo()
             return 0
         stages = _stages()
-        extra = ("evaluate-nominal", "reproduce", "export-demo")
+        extra = ("evaluate-nominal", "reproduce", "export-demo", "export")
         if command not in (*stages, *extra):
             known = ", ".join(["tasks", "demo", *stages, *extra])
             print(f"guardrl: unknown command {command!r}; commands: {known}", file=sys.stderr)
@@ -191,6 +221,9 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if command == "export-demo":
             _export_demo(task, flags)
+            return 0
+        if command == "export":
+            _export(task, flags)
             return 0
         config = _parse_stage(command, task, flags)
         _print(stages[command][1](config))

@@ -26,3 +26,23 @@ class ConfigError(GuardrlError, ValueError):
 
 class ArtifactError(GuardrlError, FileNotFoundError):
     """A dataset, checkpoint or run folder that is missing, truncated or foreign."""
+
+
+class BundleError(ArtifactError):
+    """A guard bundle (:mod:`guardrl.bundle`) that is missing or cannot be used."""
+
+
+class BundleTruncatedError(BundleError):
+    """A guard bundle whose bytes end early or fail their checksum (an interrupted copy)."""
+
+
+class NotABundleError(BundleError):
+    """A file that is not a guard bundle at all (another format, or another zip archive)."""
+
+
+class BundleVersionError(BundleError):
+    """A guard bundle written in a format version this guardrl cannot read."""
+
+
+class SpecMismatchError(GuardrlError, ValueError):
+    """A guard whose feature spec or action box does not match the task or env it meets."""
