@@ -19,12 +19,14 @@ __version__ = "0.1.0"
 __all__ = ["__version__", "load"]
 
 
-def load(path: str | os.PathLike[str], task: Any = None, max_batch: int = 256) -> BundledGuardrail:
+def load(path: str | os.PathLike[str], task: Any = None, max_batch: int = 256,
+         on_invalid: str | None = None) -> BundledGuardrail:
     """Rebuild a guard from a bundle file (:func:`guardrl.bundle.load`; no training code).
 
     ``task`` (an adapter or a registered task name), when given, is checked against the
-    bundle's feature spec. Returns a :class:`guardrl.bundle.BundledGuardrail`.
+    bundle's feature spec; ``on_invalid`` overrides the bundle's bad-input policy.
+    Returns a :class:`guardrl.bundle.BundledGuardrail`.
     """
     from guardrl.bundle import load as _load
 
-    return _load(path, task=task, max_batch=max_batch)
+    return _load(path, task=task, max_batch=max_batch, on_invalid=on_invalid)

@@ -369,8 +369,10 @@ def export_bundle(
 
 def _first_member_name(head: bytes) -> str | None:
     """Name of the first local file header of a zip, or None if ``head`` is not one."""
-    if len(head) < 30 or not head.startswith(_ZIP_MAGIC):
+    if not head.startswith(_ZIP_MAGIC):
         return None
+    if len(head) < 30:
+        return ""
     n = int.from_bytes(head[26:28], "little")
     return head[30 : 30 + n].decode("utf-8", "replace")
 
@@ -398,6 +400,11 @@ def read_bundle(path: str | os.PathLike[str]) -> Bundle:
         raise NotABundleError(
             f"{path} is not a guardrl bundle: expected a zip archive whose first member is "
             f"{HEADER!r}, got {_describe(data[:16])} ({len(data)} bytes)"
+        )
+    if first == "" or (HEADER.startswith(first) and first != HEADER):
+        raise BundleTruncatedError(
+            f"guard bundle {path} is truncated: {len(data)} bytes, it ends inside the first "
+            "zip header; export it again with `guardrl export TASK`"
         )
     if first != HEADER:
         hint = " (a torch checkpoint?)" if first.endswith("data.pkl") else ""
@@ -520,11 +527,14 @@ def _read_arrays(path: Path, archive: zipfile.ZipFile,
 
 
 def load(path: str | os.PathLike[str], task: Task | str | None = None,
-         max_batch: int = 256) -> BundledGuardrail:
+         max_batch: int = 256, on_invalid: str | None = None) -> BundledGuardrail:
     """Rebuild the guard stored in the bundle at ``path``, ready to :meth:`decide`.
 
     With ``task`` (an adapter or a registered name) the bundle's feature spec is checked
-    against it first. Raises :class:`~guardrl.errors.ArtifactError` (no file),
+    against it first. ``on_invalid`` (``raise``, ``stop`` or ``recovery``) overrides the
+    bundle's :attr:`GuardConfig.on_invalid`, the deployment's policy for bad input.
+
+    Raises :class:`~guardrl.errors.ArtifactError` (no file),
     :class:`~guardrl.errors.NotABundleError` (another kind of file),
     :class:`~guardrl.errors.BundleTruncatedError` (cut short or damaged),
     :class:`~guardrl.errors.BundleVersionError` (another format version) and
@@ -537,6 +547,12 @@ def load(path: str | os.PathLike[str], task: Task | str | None = None,
 
             task = make_task(task)
         bundle.spec.check_task(task)
+    if on_invalid is not None:
+        try:
+            config = dataclasses.replace(bundle.config, on_invalid=on_invalid)
+        except ConfigError as exc:
+            raise ConfigError(f"load: {exc}") from exc
+        bundle = dataclasses.replace(bundle, config=config)
     return bundle.guard(max_batch=max_batch)
 
 
