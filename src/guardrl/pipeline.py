@@ -47,12 +47,12 @@ from guardrl.logger import CSVLogger
 from guardrl.nominal.bc import (
     BCConfig,
     box_bounds,
-    load_nominal,
-    make_nominal,
     record_demonstrations,
     save_nominal,
     train_bc,
 )
+from guardrl.nominal.load import load_frozen_nominal, load_run_nominal
+from guardrl.nominal.sac_her import SACHERConfig
 from guardrl.online import OnlineConfig
 from guardrl.recovery import RecoveryConfig
 from guardrl.tasks import make_task
@@ -74,14 +74,20 @@ class CollectStage:
 
 @dataclass(frozen=True)
 class NominalStage:
-    """``guardrl train-nominal TASK``: behaviour-clone the expert, freeze, evaluate."""
+    """``guardrl train-nominal TASK``: train the nominal (behaviour cloning of the expert,
+    or SAC + HER for task success), freeze it, evaluate it."""
 
     task: str
     """Task name."""
     run_dir: Path
     """Run folder; the actor goes to ``run_dir/nominal/actor.pt``."""
     bc: BCConfig = field(default_factory=BCConfig)
-    """Behaviour-cloning parameters."""
+    """Behaviour-cloning parameters (``kind = bc``)."""
+    kind: str = "bc"
+    """How the nominal is trained: ``bc`` (PointMaze, Meta-World) or ``sac_her`` (Panda,
+    Table B.5)."""
+    sac_her: SACHERConfig = field(default_factory=SACHERConfig)
+    """SAC + HER parameters (``kind = sac_her``)."""
     eval_episodes: int = 100
     """Held-out evaluation episodes (0 skips evaluation)."""
     results_dir: Path | None = None
@@ -183,8 +189,16 @@ def run_collect(stage: CollectStage) -> dict[str, Any]:
     return summary
 
 
+NOMINAL_KINDS = ("bc", "sac_her")
+
+
 def run_train_nominal(stage: NominalStage) -> dict[str, Any]:
-    """Record expert demos, clone them, save the frozen actor, evaluate it."""
+    """Train the nominal its stage's ``kind`` names, save it frozen, evaluate it."""
+    if stage.kind not in NOMINAL_KINDS:
+        raise ConfigError(f"train-nominal kind must be one of {NOMINAL_KINDS}, got "
+                          f"{stage.kind!r}")
+    if stage.kind == "sac_her":
+        return run_train_sac_her(stage)
     git_commit()  # pin the provenance stamp to the code this run started from
     task = make_task(stage.task)
     out = Path(stage.run_dir) / "nominal"
@@ -208,16 +222,41 @@ def run_train_nominal(stage: NominalStage) -> dict[str, Any]:
     return summary
 
 
+def run_train_sac_her(stage: NominalStage) -> dict[str, Any]:
+    """SAC + HER for task success only (Table B.5), resumable; export the frozen actor."""
+    from guardrl.nominal.sac_her import save_sac_her, train_sac_her
+
+    git_commit()  # pin the provenance stamp to the code this run started from
+    task = make_task(stage.task)
+    make_goal_env = getattr(task, "make_goal_env", None)
+    if make_goal_env is None:
+        raise ConfigError(f"task {task.name} has no goal-conditioned env for SAC + HER")
+    out = Path(stage.run_dir) / "nominal"
+    clock = Stopwatch()
+    seed_everything(stage.sac_her.seed)
+    write_run_record(out, stage)
+    model, stats = train_sac_her(make_goal_env, stage.sac_her, out, progress=stage.progress,
+                                 log_fn=CSVLogger(out / "metrics.csv"))
+    save_sac_her(out / "actor.pt", model, stage.sac_her, task.name)
+    summary: dict[str, Any] = {"checkpoint": str(out / "actor.pt"), **stats,
+                               "train_seconds": round(clock.seconds, 2)}
+    if stage.eval_episodes > 0:
+        summary["eval"] = evaluate_nominal(stage.task, out / "actor.pt", stage.eval_episodes,
+                                           stage.results_dir, stage.progress,
+                                           train_seconds=clock.seconds)
+    atomic_write_json(out / "summary.json", summary)
+    return summary
+
+
 def evaluate_nominal(task_name: str, checkpoint: Path, episodes: int,
                      results_dir: Path | None, progress: bool = True,
                      train_seconds: float | None = None) -> dict[str, float]:
     """Evaluate a saved nominal on the held-out seeds; optionally write results/."""
     task = make_task(task_name)
-    actor, _ = load_nominal(checkpoint)
+    make_nominal = load_frozen_nominal(task, checkpoint)
     clock = Stopwatch()
     seeds = eval_seeds(episodes)
-    summary, per_episode = evaluate_policy(task, lambda env: make_nominal(task, env, actor),
-                                           seeds, progress=progress)
+    summary, per_episode = evaluate_policy(task, make_nominal, seeds, progress=progress)
     if results_dir is not None:
         from guardrl.report import write_results
 
@@ -484,11 +523,11 @@ def run_train_guard(stage: OnlineStage) -> dict[str, Any]:
     clock = Stopwatch()
     seed_everything(stage.online.seed)
     episodes, meta = load_episodes(run_dir / "dataset")
-    actor, _ = load_nominal(run_dir / "nominal" / "actor.pt")
+    make_nominal = load_run_nominal(task, run_dir)
     critic, _ = load_critic(run_dir / "critic" / "critic.pt")
     env = task.make_env()
     try:
-        nominal = make_nominal(task, env, actor)
+        nominal = make_nominal(env)
         offline = offline_transitions(episodes, nominal_actions(nominal, episodes), stage.online)
         labels = LabelConfig(**meta["metadata"]["labels"])
         learner = OnlineLearner(task, nominal, critic, offline, labels,
@@ -547,14 +586,15 @@ def load_guard(task_name: str, out: Path, reference_critic: Path, variant: str,
 
 
 def method_policy(task: Any, env: Any, method: str, run_dir: Path, training_seed: int,
-                  actor: Any) -> Any:
+                  make_nominal: Any) -> Any:
     """The policy of one results row for ``env``: ``nominal``, ``dwa``, a guard variant of
-    :data:`VARIANTS` or ``recovery_rl[_eps<x>]``, from the trained artifacts in ``run_dir``."""
+    :data:`VARIANTS` or ``recovery_rl[_eps<x>]``, from the trained artifacts in ``run_dir``;
+    ``make_nominal`` is the frozen nominal's factory (:func:`load_run_nominal`)."""
     from guardrl.evaluate import GuardedPolicy
 
     run_dir = Path(run_dir)
     low, high = box_bounds(env)
-    nominal = make_nominal(task, env, actor)
+    nominal = make_nominal(env)
     if method == "nominal":
         return nominal
     if method == "dwa":
@@ -586,7 +626,7 @@ def run_evaluate(stage: EvaluateStage) -> dict[str, Any]:
     task = make_task(stage.task)
     run_dir = Path(stage.run_dir)
     clock = Stopwatch()
-    actor, _ = load_nominal(run_dir / "nominal" / "actor.pt")
+    make_nominal = load_run_nominal(task, run_dir)
     env = task.make_env()
     low, high = box_bounds(env)
     env.close()
@@ -602,7 +642,7 @@ def run_evaluate(stage: EvaluateStage) -> dict[str, Any]:
 
             def make_policy(env: Any, method: str = method,
                             training_seed: int = training_seed) -> Any:
-                return method_policy(task, env, method, run_dir, training_seed, actor)
+                return method_policy(task, env, method, run_dir, training_seed, make_nominal)
 
             perturbed: list[Any] = []
 
@@ -698,9 +738,8 @@ def run_bench_latency(stage: LatencyStage) -> dict[str, Any]:
     run_dir = Path(stage.run_dir)
     env = task.make_env()
     low, high = box_bounds(env)
-    actor, _ = load_nominal(run_dir / "nominal" / "actor.pt")
     episodes, _ = load_episodes(run_dir / "dataset")
-    nominal = make_nominal(task, env, actor)
+    nominal = load_run_nominal(task, run_dir)(env)
     rng = np.random.default_rng(0)
     picked = [episodes[i] for i in rng.permutation(len(episodes))]
     features, actions, clearance, approach = [], [], [], []
@@ -749,6 +788,8 @@ class ReproduceStage:
     """Online-training seeds."""
     online_steps: int = 100_000
     """Online interaction steps per training seed (Table B.2: 100,000)."""
+    nominal_steps: int | None = None
+    """SAC + HER training steps of an RL-trained nominal (None: the preset's, Table B.5)."""
     episodes: int = 100
     """Held-out evaluation episodes per training seed."""
     results_dir: Path = Path("results")
@@ -790,9 +831,13 @@ def run_reproduce(stage: ReproduceStage, say: Any = None) -> dict[str, Any]:
               dataclasses.replace(presets.collect_stage(task), run_dir=run_dir,
                                   progress=stage.progress))
     if not (run_dir / "nominal" / "actor.pt").is_file():
+        nominal = presets.nominal_stage(task)
+        if stage.nominal_steps is not None:
+            nominal = dataclasses.replace(nominal, sac_her=dataclasses.replace(
+                nominal.sac_her, total_steps=stage.nominal_steps))
         timed("train-nominal", run_train_nominal,
-              dataclasses.replace(presets.nominal_stage(task), run_dir=run_dir,
-                                  results_dir=stage.results_dir, progress=stage.progress))
+              dataclasses.replace(nominal, run_dir=run_dir, results_dir=stage.results_dir,
+                                  progress=stage.progress))
     if not (run_dir / "critic" / "critic.pt").is_file():
         timed("train-critic", run_train_critic,
               dataclasses.replace(presets.critic_stage(task), run_dir=run_dir,
@@ -885,10 +930,10 @@ def run_train_recovery_rl(stage: RecoveryRLStage) -> dict[str, Any]:
     out = run_dir / "recovery_rl" / f"seed{stage.recovery_rl.seed}"
     seed_everything(stage.recovery_rl.seed)
     episodes, meta = load_episodes(run_dir / "dataset")
-    actor, _ = load_nominal(run_dir / "nominal" / "actor.pt")
+    make_nominal = load_run_nominal(task, run_dir)
     env = task.make_env()
     try:
-        nominal = make_nominal(task, env, actor)
+        nominal = make_nominal(env)
         # the n-step soft fields of the replay format are unused by Recovery RL
         from guardrl.online import offline_transitions
 

@@ -14,12 +14,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from guardrl.calibrate import CalibrationStage
 from guardrl.critic import CriticConfig
 from guardrl.data.collect import CollectConfig
 from guardrl.guard import GuardConfig
 from guardrl.labels import LabelConfig
 from guardrl.nominal.bc import BCConfig
+from guardrl.nominal.sac_her import SACHERConfig
 from guardrl.online import OnlineConfig
+from guardrl.paired import PairedStage
 from guardrl.pipeline import (
     CollectStage,
     CriticStage,
@@ -35,6 +38,10 @@ from guardrl.tasks import make_task
 
 RUNS = Path("runs")
 RESULTS = Path("results")
+METAWORLD = "metaworld-pick-place-wall"
+"""Meta-World pick-place-wall (Tables A.3, B.6): its presets differ from the maze's below."""
+PANDA = "panda-reach-obstacle"
+"""Panda reach-obstacle (Tables A.2, B.5): SAC + HER nominal, its own critic and guard."""
 
 
 def label_config(task_name: str) -> LabelConfig:
@@ -46,13 +53,25 @@ def label_config(task_name: str) -> LabelConfig:
 
 
 def collect_stage(task_name: str) -> CollectStage:
+    if task_name == PANDA:  # 200-step episodes (Table A.2)
+        return CollectStage(task=task_name, run_dir=RUNS / task_name,
+                            collect=CollectConfig(steps=100_000, episode_steps=200,
+                                                  labels=label_config(task_name)))
+    if task_name == METAWORLD:  # 200-step collection episodes (Table A.3)
+        return CollectStage(task=task_name, run_dir=RUNS / task_name,
+                            collect=CollectConfig(steps=100_000, episode_steps=200,
+                                                  labels=label_config(task_name)))
     return CollectStage(task=task_name, run_dir=RUNS / task_name,
                         collect=CollectConfig(labels=label_config(task_name)))
 
 
 def nominal_stage(task_name: str) -> NominalStage:
+    if task_name == PANDA:  # SAC + HER for task success (Table B.5)
+        return NominalStage(task=task_name, run_dir=RUNS / task_name, kind="sac_her",
+                            sac_her=SACHERConfig(), results_dir=RESULTS)
+    episodes = 150 if task_name == METAWORLD else 100  # Meta-World: the K = 150 paired pool
     return NominalStage(task=task_name, run_dir=RUNS / task_name, bc=BCConfig(),
-                        results_dir=RESULTS)
+                        eval_episodes=episodes, results_dir=RESULTS)
 
 
 def critic_config(task_name: str) -> CriticConfig:
@@ -60,14 +79,20 @@ def critic_config(task_name: str) -> CriticConfig:
     env = task.make_env()
     action_dim = int(env.action_space.shape[0])  # type: ignore[index]
     env.close()
+    if task_name == PANDA:  # Table B.5: γ_H 0.50, γ_S 0.95, τ_H 0.8, τ_S 0.7, w 1.0
+        return CriticConfig(feature_dim=task.feature_dim, action_dim=action_dim,
+                            hard_discount=0.50, soft_discount=0.95, hard_expectile=0.8,
+                            soft_expectile=0.7, soft_weight=1.0, target_ema=0.005,
+                            hard_positive_weight=5.0, learning_rate=3e-4, batch_size=256)
     # γ_H = 0.90, the online value of Table B.2, not the offline 0.99 of Table B.1: the
     # offline critic initialises the online one and is the Recovery reference critic, and
     # with 0.99 its Q_H saturates (mean 0.93 on held-out data) so θ_H and θ_rec lose their
     # meaning; 0.90 also ranks upcoming collisions better (see the Issue 2 note).
+    # τ_S = 0.8 for Meta-World, 0.7 elsewhere (Table B.1)
     return CriticConfig(feature_dim=task.feature_dim, action_dim=action_dim,
                         hard_discount=0.90, soft_discount=0.95, hard_expectile=0.8,
-                        soft_expectile=0.7, soft_weight=1.0, target_ema=0.005,
-                        hard_positive_weight=5.0)
+                        soft_expectile=0.8 if task_name == METAWORLD else 0.7,
+                        soft_weight=1.0, target_ema=0.005, hard_positive_weight=5.0)
 
 
 def critic_stage(task_name: str) -> CriticStage:
@@ -76,9 +101,69 @@ def critic_stage(task_name: str) -> CriticStage:
 
 
 def online_stage(task_name: str) -> OnlineStage:
-    """Online guardrail learning: Tables B.2 (online), B.3 (guard), B.4 (Recovery)."""
+    """Online guardrail learning: Tables B.2 (online), B.3 (guard), B.4 (Recovery);
+    Meta-World: Table B.6."""
+    if task_name == METAWORLD:
+        return metaworld_online_stage()
+    if task_name == PANDA:
+        return panda_online_stage()
     return OnlineStage(task=task_name, run_dir=RUNS / task_name, online=OnlineConfig(),
                        guard=GuardConfig(), recovery=RecoveryConfig())
+
+
+def metaworld_online_stage() -> OnlineStage:
+    """Table B.6 (robot-arm manipulation). Choices the table leaves open: the Recovery lock
+    is released at 0.08 m clearance (δ_enter 0.05 m + 3 cm hysteresis); the geometric
+    Recovery losses apply within d_thr = 0.10 m, the same distance as the z-lift gate;
+    the escape amplitude a_max stays 1 and a_lift = 0.5 is the lift added in the gate."""
+    online = OnlineConfig(total_steps=200_000, buffer_size=300_000, offline_ratio=0.25,
+                          soft_n_step=5, update_every=2, update_after=2_000,
+                          intervention_start=20_000, reference_sync=40_000)
+    guard = GuardConfig(approach_threshold=0.0, hard_high=0.92, hard_low=0.80,
+                        soft_threshold=5.0, uncertainty_threshold=0.30,
+                        recovery_threshold=0.97, recovery_enter=0.05, recovery_exit=0.08,
+                        candidates=64, projection_steps=8, trust_radius=0.5, step_size=0.05,
+                        hard_loss_weight=12.0, soft_loss_weight=0.1, action_weight=1.0,
+                        hinge_ratio=0.9, score_soft_weight=0.1, score_distance_weight=4.0,
+                        feasibility_margin=5e-4)
+    recovery = RecoveryConfig(learning_rate=1e-4, soft_weight=0.2, safe_weight=0.5,
+                              wall_weight=5.0, imitation_weight=3.0, wall_distance=0.10,
+                              lift_amplitude=0.5, lift_distance=0.10, lift_weak_z=0.2)
+    return OnlineStage(task=METAWORLD, run_dir=RUNS / METAWORLD, online=online, guard=guard,
+                       recovery=recovery)
+
+
+def panda_online_stage() -> OnlineStage:
+    """Table B.5 (Panda reach-obstacle). Values in metres: actions are ee displacements in
+    [−0.01, 0.01]³. Choices the table leaves open: the Recovery lock is released at 0.04 m
+    (δ_enter 0.02 m + 2 cm hysteresis); the Recovery Actor's residual amplitude is 0.02
+    (it can reverse a full-speed nominal step), its escape reference a_max·ĝ has
+    a_max = 0.01 (one full step away from the plate) and its geometric losses apply within
+    d_safe = 0.08 m; online w_H^pos and the remaining weights keep the maze values."""
+    online = OnlineConfig(total_steps=200_000, buffer_size=300_000, offline_ratio=0.2,
+                          soft_n_step=3, update_after=2_000, intervention_start=3_000,
+                          critic_lr=5e-5, hard_discount=0.50, soft_discount=0.95,
+                          reference_sync=40_000)
+    guard = GuardConfig(approach_threshold=0.005, hard_high=0.50, hard_low=0.01,
+                        soft_threshold=7.0, uncertainty_threshold=0.30,
+                        recovery_threshold=0.80, recovery_enter=0.02, recovery_exit=0.04,
+                        candidates=96, refine=4, projection_steps=8, trust_radius=0.008,
+                        step_size=0.0008, hard_loss_weight=12.0, soft_loss_weight=0.10,
+                        action_weight=1.0, feasibility_margin=5e-4)
+    recovery = RecoveryConfig(learning_rate=1e-4, scale=0.02, escape_amplitude=0.01,
+                              wall_distance=0.08)
+    return OnlineStage(task=PANDA, run_dir=RUNS / PANDA, online=online, guard=guard,
+                       recovery=recovery)
+
+
+def paired_stage(task_name: str) -> PairedStage:
+    """Meta-World evaluation protocols (Sec. 5.3): paired K = 150 or official MT1 50."""
+    return PairedStage(task=task_name, run_dir=RUNS / task_name, results_dir=RESULTS)
+
+
+def calibration_stage(task_name: str) -> CalibrationStage:
+    """Meta-World threshold calibration (Appendix A), 50 episodes per reference."""
+    return CalibrationStage(task=task_name, results_dir=RESULTS)
 
 
 MODELS_FROM = {"pointmaze-large-narrow": "pointmaze-large"}
@@ -88,6 +173,9 @@ MODELS_FROM = {"pointmaze-large-narrow": "pointmaze-large"}
 def evaluate_stage(task_name: str) -> EvaluateStage:
     trained_on = MODELS_FROM.get(task_name, task_name)
     protocol = "narrow_wall" if task_name in MODELS_FROM else "guardrail"
+    if task_name == PANDA:  # Table 5.4: Nominal and Guardrail (no layer ablation)
+        return EvaluateStage(task=task_name, run_dir=RUNS / task_name, results_dir=RESULTS,
+                             protocol=protocol, methods=("nominal", "guardrail"))
     return EvaluateStage(task=task_name, run_dir=RUNS / trained_on, results_dir=RESULTS,
                          protocol=protocol)
 

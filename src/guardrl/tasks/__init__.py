@@ -41,5 +41,12 @@ def _load_builtin() -> None:
     register("pointmaze-large-narrow", narrow_wall.make_narrow_wall_task)
     register("metaworld-pick-place-wall", metaworld.make_task)
 
+    def panda_reach_obstacle() -> Task:
+        from guardrl.tasks.panda import PandaReachObstacleTask  # imports pybullet lazily
+
+        return PandaReachObstacleTask()
+
+    register("panda-reach-obstacle", panda_reach_obstacle)
+
 
 __all__ = ["Geometry", "SafetyThresholds", "Task", "make_task", "register", "task_names"]

@@ -1,0 +1,61 @@
+"""One way to load a frozen nominal, whatever trained it.
+
+:func:`load_frozen_nominal` reads a nominal checkpoint, dispatches on its ``format``
+(behaviour cloning, :mod:`guardrl.nominal.bc`; SAC + HER, :mod:`guardrl.nominal.sac_her`)
+and returns a factory ``env -> policy``: the frozen nominal bound to an env, a
+``guardrl.nominal.Policy`` with ``batch`` and ``sample`` as the online learner needs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from guardrl.errors import ArtifactError
+from guardrl.tasks.base import Task
+
+NOMINAL_CHECKPOINT = Path("nominal") / "actor.pt"
+"""Where a run folder keeps its frozen nominal, whatever its format."""
+
+
+def read_checkpoint(path: Path) -> dict[str, Any]:
+    """The checkpoint's payload (weights-only load); a clear error for missing/bad files."""
+    path = Path(path)
+    if not path.is_file():
+        raise ArtifactError(
+            f"no nominal checkpoint at {path}; run `guardrl train-nominal TASK` first")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises several types for bad files
+        raise ArtifactError(
+            f"{path} is not a readable checkpoint (truncated or not a torch file): {exc}"
+        ) from exc
+    if not isinstance(payload, dict):
+        raise ArtifactError(f"{path} is not a guardrl nominal checkpoint "
+                            f"({type(payload).__name__})")
+    return payload
+
+
+def load_frozen_nominal(task: Task, checkpoint: Path) -> Callable[[Any], Any]:
+    """A factory ``env -> frozen nominal`` from the checkpoint at ``checkpoint``."""
+    from guardrl.nominal import bc, sac_her
+
+    payload = read_checkpoint(checkpoint)
+    found = payload.get("format")
+    if found == bc.CHECKPOINT_FORMAT:
+        actor, _ = bc.load_nominal(checkpoint)
+        return lambda env: bc.make_nominal(task, env, actor)
+    if found == sac_her.CHECKPOINT_FORMAT:
+        policy, meta = sac_her.load_sac_her(payload, checkpoint)
+        nominal = sac_her.make_sac_her_nominal(task, policy, meta)
+        return lambda env: nominal
+    raise ArtifactError(f"{checkpoint}: unknown nominal checkpoint format {found!r}; expected "
+                        f"{bc.CHECKPOINT_FORMAT!r} or {sac_her.CHECKPOINT_FORMAT!r}")
+
+
+def load_run_nominal(task: Task, run_dir: Path) -> Callable[[Any], Any]:
+    """:func:`load_frozen_nominal` of a run folder's ``nominal/actor.pt``."""
+    return load_frozen_nominal(task, Path(run_dir) / NOMINAL_CHECKPOINT)
