@@ -9,6 +9,8 @@
     guardrl train-recovery-rl TASK        the Recovery RL baseline (Table C.2)
     guardrl evaluate TASK [--flags]       Nominal, guard variants, DWA, Recovery RL rows
     guardrl bench-latency TASK            per-decision time of the guard (median, p99)
+    guardrl evaluate-paired TASK          Meta-World paired (K=150) / official MT1 protocol
+    guardrl calibrate-thresholds TASK     Meta-World ε_coll, ε_unsafe, R from two references
     guardrl robustness TASK               sensor/actuator faults, compromised nominals
     guardrl reproduce TASK                every stage, data to figures, resumable
     guardrl export-demo TASK              copy a trained guard into artifacts/ for the demo
@@ -53,7 +55,25 @@ def _stages() -> dict[str, tuple[Callable[[str], Any], Callable[[Any], dict[str,
                        "Fault injection and compromised nominals: Nominal vs Guardrail."),
         "bench-latency": (presets.latency_stage, pipeline.run_bench_latency,
                           "Per-decision wall time of a trained guard, per tier, one thread."),
+        "evaluate-paired": (presets.paired_stage, _run_paired,
+                            "Meta-World paired snapshot protocol (K = 150) or, with "
+                            "--protocol mt1_official, the 50 official MT1 instances."),
+        "calibrate-thresholds": (presets.calibration_stage, _run_calibrate,
+                                 "Meta-World threshold calibration (Appendix A): d_wall of a "
+                                 "wall-avoiding expert vs a wall-hugging reference."),
     }
+
+
+def _run_paired(stage: Any) -> dict[str, Any]:
+    from guardrl.paired import run_paired
+
+    return run_paired(stage)
+
+
+def _run_calibrate(stage: Any) -> dict[str, Any]:
+    from guardrl.calibrate import run_calibrate
+
+    return run_calibrate(stage)
 
 
 def _parse_stage(stage: str, task: str, args: list[str]) -> Any:
