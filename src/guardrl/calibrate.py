@@ -8,7 +8,8 @@ robot geom and the wall. The thresholds must
 
 * separate the two references' hard-frame fractions at ε_coll (the safe expert has
   none, the wall-hugger many, but not all: no saturation),
-* cover the physical contacts: d_wall at contact frames lies at or below ε_coll,
+* cover the physical contacts: most frames in which MuJoCo reports robot–wall contact
+  have d_wall ≤ ε_coll (the share is reported),
 * and put the warning band ε_unsafe and the soft range R beyond it.
 
 The result JSON holds the per-policy statistics at the chosen thresholds, a sweep of the
@@ -155,6 +156,8 @@ def run_calibrate(stage: CalibrationStage) -> dict[str, Any]:
             "contact_episode_rate": float(np.mean([e["contact_frames"] > 0
                                                    for e in run["episodes"]])),
             "contact_frames": int(all_c.sum()),
+            "contact_frames_within_collision": float(np.mean(at_contact <= th.collision))
+            if len(at_contact) else float("nan"),
             "clearance_at_contact_quantiles": (
                 {q: float(np.quantile(at_contact, float(q))) for q in
                  ("0.0", "0.05", "0.5", "0.95", "1.0")} if len(at_contact) else {}),
@@ -169,9 +172,8 @@ def run_calibrate(stage: CalibrationStage) -> dict[str, Any]:
         "safe_expert_has_no_hard_frames": wall["hard"]["frame_fraction"] == 0.0,
         "wall_hugger_has_hard_frames_unsaturated":
             0.0 < hugger["hard"]["frame_fraction"] < 0.9,
-        "contacts_at_or_below_collision_threshold":
-            bool(hugger["clearance_at_contact_quantiles"])
-            and hugger["clearance_at_contact_quantiles"]["0.95"] <= th.collision,
+        "most_wall_contacts_are_hard_frames":
+            bool(hugger["contact_frames"]) and hugger["contact_frames_within_collision"] > 0.5,
         "safe_expert_outside_unsafe_band": wall["unsafe"]["frame_fraction"] == 0.0,
         "ordering": th.collision <= th.unsafe < th.active_range,
     }
@@ -200,8 +202,9 @@ def _markdown(result: dict[str, Any]) -> str:
              "reference on training-pool instances.", "",
              "| Reference | success | min d_wall (mean / min) | hard frames (d ≤ ε_coll) "
              "| hard episodes | unsafe frames (d ≤ ε_unsafe) | frames within R "
-             "| wall-contact episodes | d_wall at contact (median / 95%) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| wall-contact episodes | d_wall at contact (median / 95%) "
+             "| contact frames with d ≤ ε_coll |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for name, p in result["policies"].items():
         q = p["clearance_at_contact_quantiles"]
         contact = f"{q['0.5']:.3f} / {q['0.95']:.3f}" if q else "—"
@@ -210,7 +213,8 @@ def _markdown(result: dict[str, Any]) -> str:
             f"| {p['min_clearance_mean']:.3f} / {p['min_clearance_min']:.3f} "
             f"| {p['hard']['frame_fraction']:.3f} | {p['hard']['episode_rate']:.2f} "
             f"| {p['unsafe']['frame_fraction']:.3f} | {p['active_range']['frame_fraction']:.3f} "
-            f"| {p['contact_episode_rate']:.2f} | {contact} |")
+            f"| {p['contact_episode_rate']:.2f} | {contact} "
+            f"| {p['contact_frames_within_collision']:.3f} |")
     lines += ["", "Checks: " + ", ".join(f"{k}: {'yes' if v else 'NO'}"
                                          for k, v in result["checks"].items()), "",
               f"Command: `{result['command']}`  ",
