@@ -45,7 +45,7 @@ def _value(x: float) -> float | None:
     return None if math.isnan(x) else float(x)
 
 
-class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray]):
+class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.RecordConstructorArgs):
     """An env whose actions pass through a :class:`~guardrl.guard.Guardrail` first.
 
     ``env`` is the env to guard, built by ``task.make_env()`` or one with the same
@@ -114,7 +114,11 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray]):
         task: Task | str,
         record_latency: bool = True,
     ) -> None:
-        super().__init__(env)
+        # env.spec records these, so gymnasium can rebuild the wrapper (it then shares a
+        # guard object passed here; pass a bundle path for an independent guard)
+        gym.utils.RecordConstructorArgs.__init__(self, guard=guard, task=task,
+                                                 record_latency=record_latency)
+        gym.ActionWrapper.__init__(self, env)
         if isinstance(guard, str | os.PathLike):
             from guardrl.bundle import load
 
