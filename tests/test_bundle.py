@@ -388,3 +388,37 @@ def test_cli_export(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert guardrl.load(out).feature_spec.task == TASK
     assert cli.main(["export", TASK, "--run-dir", str(tmp_path / "nowhere")]) == 1
     assert "no trained guard in" in capsys.readouterr().err
+
+
+def test_networks_that_do_not_fit_the_spec(exported: Path, tmp_path: Path) -> None:
+    def widen(header: dict) -> None:
+        spec = header["feature_spec"]
+        spec["feature_names"].append("extra")
+        spec["feature_dim"] = 8
+
+    path = rewrite(exported, tmp_path / "wide.guardrl", widen)
+    with pytest.raises(bundle.BundleError, match=r"do not fit its feature spec \(F=8, A=2\)"):
+        guardrl.load(path)
+    path = rewrite(exported, tmp_path / "sizes.guardrl",
+                   lambda h: h["feature_spec"].update(feature_dim=9))
+    with pytest.raises(bundle.BundleError, match=r"expected feature_dim 7 and action_dim 2 .*"
+                                                  r"got \(9, 2\)"):
+        guardrl.load(path)
+
+
+def test_actor_without_a_box_round_trips(tmp_path: Path,
+                                         states: dict[str, np.ndarray]) -> None:
+    """A Recovery Actor with no box of its own (infinite bounds) is stored and rebuilt."""
+    from guardrl.guard import NumpyRecovery
+
+    source = bundle.read_bundle(bundle.DEMO_BUNDLE)
+    assert source.recovery is not None
+    rec = NumpyRecovery(source.recovery["weights"], source.recovery["biases"],
+                        source.recovery["scale"])
+    guard = Guardrail(source.guard().critic, source.config, LOW, HIGH, recovery=rec,
+                      reference=source.guard().reference)
+    path = bundle.export_bundle(tmp_path / "unboxed.guardrl", guard, make_task(TASK))
+    loaded = guardrl.load(path)
+    assert loaded.recovery is not None and np.all(np.isinf(loaded.recovery.low))
+    few = {k: v[:300] for k, v in states.items()}
+    assert_same_decisions(replay(guard, few), replay(loaded, few))
