@@ -190,6 +190,12 @@ def test_constructor_checks_spaces(task: PointMazeTask) -> None:
         GuardedEnv(task.make_env(), {}, task)  # type: ignore[arg-type]
     with pytest.raises(TypeError, match=r"expected a task adapter with \.geometry\(\)"):
         GuardedEnv(task.make_env(), guard, object())  # type: ignore[arg-type]
+    plain = GuardedEnv(gym.make("PointMaze_MediumDense-v3"), guard, task)  # no adapter data
+    with pytest.raises(SpecMismatchError, match=r"cannot compute the geometry of this env "
+                                                r"\(AttributeError: .*build the env with "
+                                                r"task.make_env\(\)"):
+        plain.reset(seed=0)
+    plain.close()
     # a bundle path and a task name work as well
     env = GuardedEnv(task.make_env(), DEMO_BUNDLE, TASK)
     assert env.guard.feature_spec.task == TASK

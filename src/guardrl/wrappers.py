@@ -80,7 +80,9 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
     rejects (NaN/inf, wrong shape) raise :class:`~guardrl.errors.InvalidInputError` (the
     latter from the ``reset``/``step`` that returned it) with ``"raise"``, or execute the
     fail-safe action of ``"stop"`` / ``"recovery"`` (tier ``invalid``, the message in
-    ``invalid_reason``). Stepping before ``reset`` raises :class:`gymnasium.error.ResetNeeded`.
+    ``invalid_reason``). Stepping before ``reset`` raises :class:`gymnasium.error.ResetNeeded`;
+    an env the adapter cannot read (not built by ``task.make_env()``) raises
+    :class:`~guardrl.errors.SpecMismatchError` at the first ``reset``.
 
     Example:
         >>> import numpy as np
@@ -207,6 +209,11 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
             self._obs_error = f"observation: {exc}"
             if self.guard.config.on_invalid == "raise":
                 raise InvalidInputError(self._obs_error) from exc
+        except (AttributeError, KeyError, TypeError) as exc:  # an env the adapter did not build
+            raise SpecMismatchError(
+                f"GuardedEnv: task {self.task.name!r} cannot compute the geometry of this env "
+                f"({type(exc).__name__}: {exc}); build the env with task.make_env()"
+            ) from exc
 
     def _decide(self, nominal: Any) -> tuple[np.ndarray, Decision, dict[str, Any]]:
         if not self._started:
