@@ -388,6 +388,9 @@ def test_cli_export(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert guardrl.load(out).feature_spec.task == TASK
     assert cli.main(["export", TASK, "--run-dir", str(tmp_path / "nowhere")]) == 1
     assert "no trained guard in" in capsys.readouterr().err
+    assert cli.main(["export", TASK, "--run-dir", str(ROOT), "--variant", "hard_only"]) == 1
+    assert ("export: variant must be one of guardrail, soft_only, recovery_only, got "
+            "'hard_only'") in capsys.readouterr().err
 
 
 def test_networks_that_do_not_fit_the_spec(exported: Path, tmp_path: Path) -> None:
