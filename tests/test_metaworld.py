@@ -3,8 +3,10 @@ snapshots, the z-lift gate, and smoke runs of every stage at tiny budgets."""
 
 from __future__ import annotations
 
+import json
 import pickle
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -82,7 +84,8 @@ def test_wall_distance_and_direction_by_hand() -> None:
     d, g = wall.nearest(np.array([0.1, 0.70, 0.05]))  # in front of the face
     assert d == pytest.approx(0.04) and np.allclose(g, [0, -1, 0])
     d, g = wall.nearest(np.array([0.1, 0.78, 0.15]))  # above and behind the top edge
-    assert d == pytest.approx(np.hypot(0.02, 0.03)) and np.allclose(g, np.array([0, 0.02, 0.03]) / d)
+    assert d == pytest.approx(np.hypot(0.02, 0.03))
+    assert np.allclose(g, np.array([0, 0.02, 0.03]) / d)
     d, g = wall.nearest(np.array([0.1, 0.745, 0.06]))  # inside: penetration, out the front
     assert d == pytest.approx(-0.005) and np.allclose(g, [0, -1, 0])
 
@@ -147,3 +150,104 @@ def test_z_lift_gate_only_near_the_wall_with_a_horizontal_gradient() -> None:
     low, high = -torch.ones(4), torch.ones(4)
     escape = escape_residual(nominal, away, 1.0, low, high, lift)
     np.testing.assert_allclose(escape.numpy()[0], [0, -1, 0.5, 0])
+
+
+# -- every stage at tiny budgets on the real env ------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tiny_mw_run(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+    """Collect 1,000 steps, clone 2 demos, a 40-step critic, a 300-step online guard and a
+    300-step Recovery RL model, all on the real Meta-World env."""
+    from dataclasses import replace
+
+    from guardrl import pipeline, presets
+
+    run_dir = tmp_path_factory.mktemp("mw_run")
+    col = presets.collect_stage(TASK)
+    pipeline.run_collect(replace(col, run_dir=run_dir, progress=False,
+                                 collect=replace(col.collect, steps=1000, episode_steps=100)))
+    nom = presets.nominal_stage(TASK)
+    pipeline.run_train_nominal(replace(nom, run_dir=run_dir, progress=False, results_dir=None,
+                                       eval_episodes=0,
+                                       bc=replace(nom.bc, demo_episodes=2, epochs=2)))
+    cri = presets.critic_stage(TASK)
+    pipeline.run_train_critic(replace(cri, run_dir=run_dir, progress=False, results_dir=None,
+                                      shuffled_control=False, holdout_fraction=0.5,
+                                      critic=replace(cri.critic, steps=40, hidden_dim=32)))
+    st = presets.online_stage(TASK)
+    pipeline.run_train_guard(replace(
+        st, run_dir=run_dir, progress=False,
+        online=replace(st.online, total_steps=300, update_after=100, batch_size=32,
+                       recovery_pretrain=5, checkpoint_every=100, intervention_start=100),
+        guard=replace(st.guard, candidates=16), recovery=replace(st.recovery, hidden_dim=16)))
+    rrl = presets.recovery_rl_stage(TASK)
+    pipeline.run_train_recovery_rl(replace(
+        rrl, run_dir=run_dir, progress=False,
+        recovery_rl=replace(rrl.recovery_rl, total_steps=300, pretrain_steps=20,
+                            update_after=100, batch_size=32, hidden_dim=16,
+                            checkpoint_every=100)))
+    return run_dir
+
+
+def test_collected_data_has_4d_actions_and_8d_features(tiny_mw_run) -> None:  # type: ignore[no-untyped-def]
+    from guardrl.data.dataset import load_dataset
+
+    data = load_dataset(tiny_mw_run / "dataset")
+    assert data.features.shape[1] == 8 and data.actions.shape[1] == 4
+    assert np.all(np.abs(data.actions) <= 1.0)
+    assert (tiny_mw_run / "online" / "seed0" / "guard.json").is_file()
+    guard = json.loads((tiny_mw_run / "online" / "seed0" / "guard.json").read_text())
+    assert guard["recovery"]["lift_amplitude"] == 0.5  # Table B.6 z-lift gate carried
+
+
+@pytest.mark.parametrize("protocol", ["paired", "mt1_official"])
+def test_protocols_write_results_with_cis_and_contingency(tiny_mw_run, tmp_path, protocol) -> None:  # type: ignore[no-untyped-def]
+    from guardrl.paired import PairedStage, run_paired
+
+    stage = PairedStage(task=TASK, run_dir=tiny_mw_run, protocol=protocol, instances=2,
+                        bootstrap=200, results_dir=tmp_path, progress=False,
+                        methods=("nominal", "guardrail", "recovery_only",
+                                 "recovery_rl_eps0.5"))
+    summary = run_paired(stage)
+    result = json.loads((tmp_path / TASK / f"{protocol}.json").read_text())
+    assert result["instances"] == 2 and set(result["methods"]) == set(stage.methods)
+    for name, row in result["methods"].items():
+        low, high = row["task_success_ci"]
+        assert 0.0 <= low <= row["task_success"] <= high <= 1.0
+        assert len(result["per_episode"][name]) == 2
+        if name != "nominal":
+            table = row["contingency_vs_nominal"]
+            assert sum(table.values()) == 2
+    assert (tmp_path / TASK / f"{protocol}.md").read_text().startswith(f"# {TASK}")
+    if protocol == "paired" and result["rescue_instance"] is not None:
+        assert all(Path(f).is_file() for f in summary["figures"])
+
+
+def test_paired_rows_start_from_the_identical_state(tiny_mw_run, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """The nominal row of the paired protocol is deterministic: it equals a plain reset."""
+    from guardrl.evaluate import run_episode
+    from guardrl.nominal.load import load_run_nominal
+    from guardrl.paired import PairedStage, run_paired
+
+    run_paired(PairedStage(task=TASK, run_dir=tiny_mw_run, instances=2, bootstrap=10,
+                           results_dir=tmp_path, progress=False, figures=False,
+                           methods=("nominal",)))
+    rows = json.loads((tmp_path / TASK / "paired.json").read_text())["per_episode"]["nominal"]
+    task = make_task(TASK)
+    env = task.make_env()
+    nominal = load_run_nominal(task, tiny_mw_run)(env)
+    plain = run_episode(task, env, nominal, EVAL_SEED_BASE + 1)
+    env.close()
+    assert rows[1]["collisions"] == plain.collisions and rows[1]["steps"] == plain.steps
+
+
+def test_calibration_command_writes_checks(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from guardrl.calibrate import CalibrationStage, run_calibrate
+
+    summary = run_calibrate(CalibrationStage(task=TASK, episodes=2, results_dir=tmp_path,
+                                             progress=False))
+    result = json.loads((tmp_path / TASK / "threshold_calibration.json").read_text())
+    assert result["policies"]["wall"]["hard"]["frame_fraction"] == 0.0
+    assert set(summary["checks"]) == set(result["checks"])
+    assert Path(summary["figure"]).is_file()

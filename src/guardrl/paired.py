@@ -182,7 +182,7 @@ def _mt1_start(env: Any, index: int) -> Any:
 
 def run_paired(stage: PairedStage) -> dict[str, Any]:
     """Run one protocol; write ``<protocol>.json`` / ``.md`` (and the figures)."""
-    from guardrl.nominal.bc import load_nominal, make_nominal
+    from guardrl.nominal.load import load_run_nominal
     from guardrl.pipeline import _result_header, git_commit, method_policy
     from guardrl.tasks import make_task
     from guardrl.tasks.metaworld import OFFICIAL_INSTANCES, restore, snapshot
@@ -193,14 +193,14 @@ def run_paired(stage: PairedStage) -> dict[str, Any]:
         raise ConfigError(f"the paired protocols need a task with snapshots, not {task.name}")
     run_dir = Path(stage.run_dir)
     clock = Stopwatch()
-    actor, _ = load_nominal(run_dir / "nominal" / "actor.pt")
+    make_nominal = load_run_nominal(task, run_dir)
     env = task.make_env()
     limit = OFFICIAL_INSTANCES if stage.protocol == "mt1_official" else task.eval_pool_size
     count = min(stage.instances, limit)
     per_method: dict[str, list[EpisodeMetrics]] = {m: [] for m in stage.methods}
     method_seconds = dict.fromkeys(stage.methods, 0.0)
     try:
-        policies = {m: method_policy(task, env, m, run_dir, stage.training_seed, actor)
+        policies = {m: method_policy(task, env, m, run_dir, stage.training_seed, make_nominal)
                     for m in stage.methods}
         bar = tqdm(range(count), desc=f"{stage.protocol} {task.name}",
                    disable=not stage.progress)
@@ -229,7 +229,7 @@ def run_paired(stage: PairedStage) -> dict[str, Any]:
         if stage.figures and stage.protocol == "paired" and "guardrail" in per_method:
             rescue = _rescue_index(nominal, per_method["guardrail"])
             if rescue is not None:
-                data = _rescue_replay(task, env, policies, rescue, actor, run_dir,
+                data = _rescue_replay(task, env, policies, rescue, run_dir,
                                       stage.training_seed, make_nominal)
                 atomic_write_json(out / "rescue_episode.json", data)
                 figures = render_rescue_figures(data, out)
@@ -262,8 +262,8 @@ def _rescue_index(nominal: list[EpisodeMetrics], guarded: list[EpisodeMetrics]) 
                                     nominal[i].collisions - guarded[i].collisions))
 
 
-def _rescue_replay(task: Any, env: Any, policies: dict[str, Any], index: int, actor: Any,
-                   run_dir: Path, training_seed: int, make_nominal: Any) -> dict[str, Any]:
+def _rescue_replay(task: Any, env: Any, policies: dict[str, Any], index: int, run_dir: Path,
+                   training_seed: int, make_nominal: Any) -> dict[str, Any]:
     """Replay instance ``index`` for Nominal and Guardrail with per-step recording (the
     replay is deterministic, so it is the evaluated episode)."""
     from guardrl.critic import load_critic
@@ -278,7 +278,7 @@ def _rescue_replay(task: Any, env: Any, policies: dict[str, Any], index: int, ac
                                      "high": task.wall(env).high.tolist()},
                             "collision_threshold": task.thresholds.collision}
     for method in ("nominal", "guardrail"):
-        recorder = StepRecorder(task, env, policies[method], make_nominal(task, env, actor))
+        recorder = StepRecorder(task, env, policies[method], make_nominal(env))
         metrics = run_episode(task, env, recorder, seed, start=lambda: restore(env, snap))
         rows = recorder.rows
         data[method] = {"metrics": dataclasses.asdict(metrics),
