@@ -55,6 +55,7 @@ from enum import IntEnum
 from typing import Any, NamedTuple
 
 import numpy as np
+from scipy.special import expit
 from torch import nn
 
 from guardrl.errors import ConfigError, InvalidInputError
@@ -154,6 +155,12 @@ class GuardConfig:
     """Allow emergency Recovery (False: the Soft-only variant)."""
     seed: int = 0
     """Seed of the guard's own candidate generator; >= 0."""
+    warm_start: bool = False
+    """Warm start (Sec. 6.3): when the previous step of the same env executed an accepted
+    soft correction ``Δ = a_soft - a_nom``, the last of this step's K candidates is replaced
+    by ``clip(a_nom + Δ)`` (still in the trust region). The K candidates are drawn as
+    without it, so the generator stays in step. Needs a per-env state: :meth:`Guardrail.decide`
+    or :meth:`Guardrail.decide_batch` with a :class:`RecoveryLock`."""
     on_invalid: str = "raise"
     """What :meth:`Guardrail.decide` does with invalid input: NaN/inf or wrong-shaped
     features/clearance/approach, or a nominal action that is NaN or outside the action box
@@ -209,7 +216,7 @@ class GuardConfig:
             "merit_penalty",
         ):
             _cfg_float(name, getattr(self, name), low=0.0)
-        for name in ("soft_correction", "recovery"):
+        for name in ("soft_correction", "recovery", "warm_start"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"GuardConfig.{name} must be a bool, got {getattr(self, name)!r}")
         _cfg_int("seed", self.seed, minimum=0)
@@ -357,16 +364,22 @@ class RecoveryLock:
     """Per-environment Recovery hysteresis state for :meth:`Guardrail.decide_batch`.
 
     ``active[i]`` says whether env ``i`` is locked into Recovery and ``steps[i]`` how many
-    steps the lock has lasted. Call :meth:`reset` for an env when its episode restarts.
+    steps the lock has lasted; ``warm``/``offset`` carry the warm-start correction. Call
+    :meth:`reset` for an env when its episode restarts.
     """
 
-    __slots__ = ("active", "steps")
+    __slots__ = ("active", "steps", "warm", "offset")
 
     def __init__(self, n_envs: int) -> None:
         if isinstance(n_envs, bool) or not isinstance(n_envs, int | np.integer) or n_envs < 1:
             raise InvalidInputError(f"RecoveryLock: expected n_envs >= 1, got {n_envs!r}")
         self.active = np.zeros(int(n_envs), dtype=bool)
         self.steps = np.zeros(int(n_envs), dtype=np.int64)
+        self.warm = np.zeros(int(n_envs), dtype=bool)
+        """Warm start (:attr:`GuardConfig.warm_start`): env ``i``'s previous step executed an
+        accepted soft correction, whose offset ``a_soft - a_nom`` is ``offset[i]``."""
+        self.offset: np.ndarray | None = None
+        """(n_envs, A) float32, allocated by the guard on first use."""
 
     def __len__(self) -> int:
         return int(self.active.shape[0])
@@ -376,9 +389,11 @@ class RecoveryLock:
         if index is None:
             self.active[:] = False
             self.steps[:] = 0
+            self.warm[:] = False
         else:
             self.active[index] = False
             self.steps[index] = 0
+            self.warm[index] = False
 
 
 # --------------------------------------------------------------------------------------
@@ -522,13 +537,21 @@ class _TwinViews(NamedTuple):
     seed: np.ndarray
     ga: np.ndarray
     gsum: np.ndarray
-    logits: np.ndarray
+    coef: np.ndarray
+    sel: np.ndarray
+    lmax: np.ndarray
+    rmin: np.ndarray
     p: np.ndarray
-    s: np.ndarray
-    t: np.ndarray
     hard: np.ndarray
     soft: np.ndarray
     dis: np.ndarray
+    # refinement work space (Eq. 4.19)
+    center: np.ndarray
+    diff: np.ndarray
+    sq: np.ndarray
+    hinge: np.ndarray
+    dh: np.ndarray
+    norm: np.ndarray
 
 
 class NumpyTwinCritic:
@@ -641,20 +664,20 @@ class NumpyTwinCritic:
         d = self.feature_dim + self.action_dim
         a = self.action_dim
         self._capacity = capacity
-        self._bx = np.empty(capacity * d, dtype=_F32)
-        self._bacts = [np.empty(2 * capacity * w, dtype=_F32) for w in self._widths]
-        self._bgrads = [np.empty(2 * capacity * w, dtype=_F32) for w in self._widths[:-1]]
-        self._bmasks = [np.empty(2 * capacity * w, dtype=bool) for w in self._widths[:-1]]
-        self._bseed = np.empty(2 * capacity * 2, dtype=_F32)
-        self._bga = np.empty(2 * capacity * a, dtype=_F32)
-        self._bgsum = np.empty(capacity * a, dtype=_F32)
-        self._blogits = np.empty(2 * capacity, dtype=_F32)
-        self._bp = np.empty(2 * capacity, dtype=_F32)
-        self._bs = np.empty(2 * capacity, dtype=_F32)
-        self._bt = np.empty(2 * capacity, dtype=_F32)
-        self._bhard = np.empty(capacity, dtype=_F32)
-        self._bsoft = np.empty(capacity, dtype=_F32)
-        self._bdis = np.empty(capacity, dtype=_F32)
+        c = capacity
+
+        def buf(*shape: int, dtype: Any = _F32) -> np.ndarray:
+            return np.empty((*shape,), dtype=dtype)
+
+        self._bx = buf(c * d)
+        self._bacts = [buf(2 * c * w) for w in self._widths]
+        self._bgrads = [buf(2 * c * w) for w in self._widths[:-1]]
+        self._bmasks = [buf(2 * c * w, dtype=bool) for w in self._widths[:-1]]
+        self._bflat = {name: buf(size * c) for name, size in (
+            ("seed", 4), ("ga", 2 * a), ("gsum", a), ("coef", 2), ("lmax", 1), ("rmin", 1),
+            ("p", 2), ("hard", 1), ("soft", 1), ("dis", 1), ("center", a), ("diff", a),
+            ("sq", a), ("hinge", 1), ("dh", 1), ("norm", 1))}
+        self._bsel = buf(2 * c, dtype=bool)
         self._views: dict[int, _TwinViews] = {}
 
     def _view(self, n: int) -> _TwinViews:
@@ -666,21 +689,33 @@ class NumpyTwinCritic:
         d = self.feature_dim + self.action_dim
         a = self.action_dim
         ws = self._widths
+        f = self._bflat
+
+        def part(name: str, *shape: int) -> np.ndarray:
+            return f[name][: int(np.prod(shape))].reshape(shape)
+
         v = _TwinViews(
             x=self._bx[: n * d].reshape(n, d),
             acts=[b[: 2 * n * w].reshape(2, n, w) for b, w in zip(self._bacts, ws, strict=True)],
             grads=[b[: 2 * n * w].reshape(2, n, w) for b, w in zip(self._bgrads, ws, strict=False)],
             masks=[b[: 2 * n * w].reshape(2, n, w) for b, w in zip(self._bmasks, ws, strict=False)],
-            seed=self._bseed[: 4 * n].reshape(2, n, 2),
-            ga=self._bga[: 2 * n * a].reshape(2, n, a),
-            gsum=self._bgsum[: n * a].reshape(n, a),
-            logits=self._blogits[: 2 * n].reshape(2, n),
-            p=self._bp[: 2 * n].reshape(2, n),
-            s=self._bs[: 2 * n].reshape(2, n),
-            t=self._bt[: 2 * n].reshape(2, n),
-            hard=self._bhard[:n],
-            soft=self._bsoft[:n],
-            dis=self._bdis[:n],
+            seed=part("seed", 2, n, 2),
+            ga=part("ga", 2, n, a),
+            gsum=part("gsum", n, a),
+            coef=part("coef", n, 2),
+            sel=self._bsel[: 2 * n].reshape(n, 2),
+            lmax=part("lmax", n),
+            rmin=part("rmin", n),
+            p=part("p", 2, n),
+            hard=part("hard", n),
+            soft=part("soft", n),
+            dis=part("dis", n),
+            center=part("center", n, a),
+            diff=part("diff", n, a),
+            sq=part("sq", n, a),
+            hinge=part("hinge", n),
+            dh=part("dh", n),
+            norm=part("norm", n),
         )
         if len(self._views) < 512:
             self._views[n] = v
@@ -696,11 +731,14 @@ class NumpyTwinCritic:
         x[:, :, self.feature_dim :] = actions
         return n
 
-    def _forward(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _forward(
+        self, n: int, disagreement: bool = True
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Forward pass over the first ``n`` loaded rows; returns buffer views.
 
-        ``Q̂_H = sigmoid(max_i q_Hi)`` (Eq. 4.6), ``Q̂_S = min_i softplus(raw_i)`` (Eq. 4.7)
-        and ``û_H = |sigmoid(q_H1) - sigmoid(q_H2)|``.
+        ``Q̂_H = sigmoid(max_i q_Hi)`` (Eq. 4.6), ``Q̂_S = min_i softplus(raw_i) =
+        softplus(min_i raw_i)`` (Eq. 4.7, softplus is monotone) and, when ``disagreement``,
+        ``û_H = |sigmoid(q_H1) - sigmoid(q_H2)|`` (else the ``dis`` view is stale).
         """
         v = self._view(n)
         h = v.x
@@ -711,44 +749,36 @@ class NumpyTwinCritic:
             if l < last:
                 np.maximum(z, 0.0, out=z)
             h = z
-        np.copyto(v.logits, h[:, :, 0])
-        p = _sigmoid_into(v.logits, v.p)
-        np.maximum(p[0], p[1], out=v.hard)  # sigmoid is monotone: sigmoid(max) = max(sigmoid)
-        np.subtract(p[0], p[1], out=v.dis)
-        np.abs(v.dis, out=v.dis)
-        raw = h[:, :, 1]
-        s, t = v.s, v.t
-        np.abs(raw, out=s)
-        np.negative(s, out=s)
-        np.exp(s, out=s)
-        np.log1p(s, out=s)
-        np.maximum(raw, 0.0, out=t)
-        s += t  # softplus(raw) = max(raw, 0) + log1p(exp(-|raw|))
-        np.minimum(s[0], s[1], out=v.soft)
+        np.maximum(h[0, :, 0], h[1, :, 0], out=v.lmax)
+        expit(v.lmax, out=v.hard)
+        np.minimum(h[0, :, 1], h[1, :, 1], out=v.rmin)
+        np.logaddexp(0.0, v.rmin, out=v.soft)
+        if disagreement:
+            expit(h[:, :, 0], out=v.p)
+            np.subtract(v.p[0], v.p[1], out=v.dis)
+            np.abs(v.dis, out=v.dis)
         return v.hard, v.soft, v.dis
 
-    def _backward(self, n: int, d_hard: np.ndarray, d_soft: np.ndarray | float) -> np.ndarray:
+    def _backward(self, n: int, d_hard: np.ndarray | float, d_soft: float) -> np.ndarray:
         """Action gradient of ``d_hard · Q̂_H + d_soft · Q̂_S`` after :meth:`_forward` (n rows).
 
         The hard term backpropagates through the member with the larger logit (Eq. 4.6),
         the soft term through the member with the smaller soft value (Eq. 4.7), exactly as
-        autograd does through ``max``/``min``. Returns a (n, A) buffer view.
+        autograd does through ``max``/``min`` (ties go to the first member). Returns a
+        (n, A) buffer view.
         """
         v = self._view(n)
         out = v.acts[-1]
-        logits = v.logits
-        seed = v.seed
-        hard = v.hard
-        dh = d_hard * hard * (1.0 - hard)  # sigmoid'(max logit)
-        first = logits[0] >= logits[1]
-        np.multiply(dh, first, out=seed[0, :, 0])
-        np.subtract(dh, seed[0, :, 0], out=seed[1, :, 0])
-        s = v.s
-        first_s = s[0] <= s[1]
-        raw_sel = np.where(first_s, out[0, :, 1], out[1, :, 1])
-        ds = d_soft * _sigmoid_into(raw_sel, raw_sel)  # softplus' = sigmoid
-        np.multiply(ds, first_s, out=seed[0, :, 1])
-        np.subtract(ds, seed[0, :, 1], out=seed[1, :, 1])
+        coef, sel, seed = v.coef, v.sel, v.seed
+        np.subtract(1.0, v.hard, out=coef[:, 0])
+        coef[:, 0] *= v.hard  # sigmoid'(max logit)
+        coef[:, 0] *= d_hard
+        expit(v.rmin, out=coef[:, 1])  # softplus'(min raw) = sigmoid
+        coef[:, 1] *= d_soft
+        np.greater_equal(out[0, :, 0], out[1, :, 0], out=sel[:, 0])
+        np.less_equal(out[0, :, 1], out[1, :, 1], out=sel[:, 1])
+        np.multiply(coef, sel, out=seed[0])
+        np.subtract(coef, seed[0], out=seed[1])
         g = seed
         for l in range(len(v.acts) - 1, 0, -1):
             gh = v.grads[l - 1]
@@ -760,11 +790,75 @@ class NumpyTwinCritic:
         np.matmul(g, self._w0a, out=v.ga)
         return np.add(v.ga[0], v.ga[1], out=v.gsum)
 
+    def _refine(
+        self,
+        phi: np.ndarray,
+        points: np.ndarray,
+        nominal: np.ndarray,
+        hinge: np.ndarray,
+        config: GuardConfig,
+        low: np.ndarray,
+        high: np.ndarray,
+    ) -> np.ndarray:
+        """Projected normalised gradient descent (Eq. 4.19) on Eq. 4.20, in place.
+
+        ``phi`` (R, F), ``points`` (R, M, A) contiguous float32 (updated and returned),
+        ``nominal`` (R, A), ``hinge`` (R,) = ``κ Q̂_H(a_nom)``. Each of the
+        ``config.projection_steps`` steps is ``a <- Π[a - η ∇L/(||∇L|| + 1e-8)]`` with
+        ``∇L = 2 λ_H max(0, Q̂_H(a) - h) ∇Q̂_H + λ_S ∇Q̂_S + 2 λ_a (a - a_nom)`` (the
+        gradients through the max/min member, Eqs. 4.6-4.7); Π is
+        :func:`project_to_trust_region`. All R·M points advance together (one batched
+        forward and backward per step) in preallocated buffers.
+        """
+        r, m, a = points.shape
+        n = r * m
+        v = self._view(n)
+        x3 = v.x.reshape(r, m, -1)
+        x3[:, :, : self.feature_dim] = phi[:, None, :]
+        xa = v.x[:, self.feature_dim :]
+        pts = points.reshape(n, a)
+        center, diff, sq, norm, dh = v.center, v.diff, v.sq, v.norm, v.dh
+        np.copyto(center.reshape(r, m, a), nominal[:, None, :])
+        np.copyto(v.hinge.reshape(r, m), hinge[:, None])
+        two_h = 2.0 * config.hard_loss_weight
+        two_a = 2.0 * config.action_weight
+        radius, eta = config.trust_radius, config.step_size
+        for _ in range(config.projection_steps):
+            np.copyto(xa, pts)
+            self._forward(n, disagreement=False)
+            np.subtract(v.hard, v.hinge, out=dh)
+            np.maximum(dh, 0.0, out=dh)
+            dh *= two_h
+            grad = self._backward(n, dh, config.soft_loss_weight)
+            np.subtract(pts, center, out=diff)
+            diff *= two_a
+            grad += diff
+            np.multiply(grad, grad, out=sq)
+            np.add.reduce(sq, axis=1, out=norm)
+            np.sqrt(norm, out=norm)
+            norm += 1e-8
+            np.divide(eta, norm, out=norm)
+            grad *= norm[:, None]
+            pts -= grad
+            # Π: radially onto the ball around a_nom, then the box
+            np.subtract(pts, center, out=diff)
+            np.multiply(diff, diff, out=sq)
+            np.add.reduce(sq, axis=1, out=norm)
+            np.sqrt(norm, out=norm)
+            np.maximum(norm, 1e-30, out=norm)
+            np.divide(radius, norm, out=norm)
+            np.minimum(norm, 1.0, out=norm)
+            diff *= norm[:, None]
+            np.add(center, diff, out=pts)
+            np.maximum(pts, low, out=pts)
+            np.minimum(pts, high, out=pts)
+        return points
+
     def _evaluate_grouped(
-        self, phi: np.ndarray, actions: np.ndarray
+        self, phi: np.ndarray, actions: np.ndarray, disagreement: bool = True
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Evaluate ``actions`` (R, M, A) at ``phi`` (R, F); returns (R*M,) buffer views."""
-        return self._forward(self._load_inputs(phi, actions))
+        return self._forward(self._load_inputs(phi, actions), disagreement)
 
     def _loss_gradient_grouped(
         self,
@@ -1151,6 +1245,10 @@ class Guardrail:
         self._alloc(max_batch)
         k = cfg.candidates
         self._cand = np.empty((_SOFT_CHUNK, k, a), dtype=_F32)
+        self._cdiff = np.empty((_SOFT_CHUNK, k, a), dtype=_F32)
+        self._score = np.empty((_SOFT_CHUNK, k), dtype=_F32)
+        self._dist2 = np.empty((_SOFT_CHUNK, k), dtype=_F32)
+        self._pts = np.empty((_SOFT_CHUNK, min(cfg.refine, k), a), dtype=_F32)
         self._rad = np.empty((_SOFT_CHUNK, k), dtype=_F32)
         self._last_n = 0
 
@@ -1197,6 +1295,13 @@ class Guardrail:
         self._trig = np.empty((capacity, 3), dtype=bool)
         self._acc = np.empty(capacity, dtype=bool)
         self._lsteps = np.empty(capacity, dtype=np.int64)
+
+    def sources(self) -> dict[str, nn.Module | None]:
+        """The torch modules this guard copied (``critic``, ``reference``, ``recovery``);
+        None where it was built from numpy copies. The reference is the critic when tied."""
+        return {"critic": self._critic_src,
+                "reference": self._critic_src if self._reference_tied else self._reference_src,
+                "recovery": self._recovery_src}
 
     # -- state -------------------------------------------------------------------------
     def reset(self) -> None:
@@ -1442,6 +1547,12 @@ class Guardrail:
         self._acc[:n] = False
         self._lsteps[:n] = 0
 
+        warm = _NO_WARM
+        if cfg.warm_start and lock is not None:
+            if lock.offset is None:
+                lock.offset = np.zeros((len(lock), self.action_dim), dtype=_F32)
+            warm = lock.warm.copy()
+            lock.warm[:] = False
         # 0. Recovery lock (hysteresis): release on clearance >= exit or max lock length.
         held = _EMPTY
         if lock is not None and lock.active.any():
@@ -1499,7 +1610,7 @@ class Guardrail:
             if cfg.soft_correction:
                 todo = rows[plain & (c1 | c2 | c3)]
                 for start in range(0, todo.size, _SOFT_CHUNK):
-                    self._soft_correct(todo[start : start + _SOFT_CHUNK])
+                    self._soft_correct(todo[start : start + _SOFT_CHUNK], lock, warm)
         # Recovery action (Eq. 4.22) for locked and emergency states.
         rec_rows = np.concatenate([held, emergency]) if held.size else emergency
         if rec_rows.size:
@@ -1510,8 +1621,12 @@ class Guardrail:
             np.clip(out, self._low32, self._high32, out=out)
             act[rec_rows] = out
 
-    def _soft_correct(self, rows: np.ndarray) -> None:
-        """Soft correction (Eqs. 4.18-4.21) for a chunk of triggered states ``rows``."""
+    def _soft_correct(self, rows: np.ndarray, lock: RecoveryLock | None, warm: np.ndarray) -> None:
+        """Soft correction (Eqs. 4.18-4.21) for a chunk of triggered states ``rows``.
+
+        ``warm`` (bool per row of the call, :attr:`GuardConfig.warm_start`) marks the rows
+        whose last candidate is replaced by the previous step's accepted offset.
+        """
         cfg = self.config
         r = rows.size
         k = cfg.candidates
@@ -1524,39 +1639,34 @@ class Guardrail:
         cand = sample_trust_region(
             self.rng, nom, radius, low, high, out=self._cand[:r], radii=self._rad[:r]
         )
-        hard_c, soft_c, _ = self.critic._evaluate_grouped(phi, cand)
-        hard_c = hard_c.reshape(r, k)
-        soft_c = soft_c.reshape(r, k)
-        dist2 = np.sum(np.square(cand - nom[:, None, :]), axis=-1)
-        score = hard_c + cfg.score_soft_weight * soft_c + cfg.score_distance_weight * dist2
-        keep = hard_c < hb[:, None].astype(_F32)
-        # Kept candidates (Q̂_H below a_nom's) first, each group by ascending score; when none
-        # is kept the best-scoring candidates are refined anyway (acceptance decides).
-        by_score = np.argsort(score, axis=1, kind="stable")
-        dropped = ~np.take_along_axis(keep, by_score, axis=1)
-        order = np.take_along_axis(by_score, np.argsort(dropped, axis=1, kind="stable"), axis=1)
+        if warm.size and lock is not None and lock.offset is not None and warm[rows].any():
+            w = np.flatnonzero(warm[rows])
+            seeded = nom[w] + lock.offset[rows[w]]
+            np.clip(seeded, low, high, out=seeded)
+            cand[w, k - 1] = seeded
+        hard_c, soft_c, _ = self.critic._evaluate_grouped(phi, cand, disagreement=False)
+        diff = self._cdiff[:r]
+        np.subtract(cand, nom[:, None, :], out=diff)
+        np.multiply(diff, diff, out=diff)
+        dist2 = np.add.reduce(diff, axis=2, out=self._dist2[:r])
+        dist2 *= cfg.score_distance_weight
+        score = np.multiply(soft_c.reshape(r, k), cfg.score_soft_weight, out=self._score[:r])
+        score += hard_c.reshape(r, k)
+        score += dist2  # Eq. 4.18: Q̂_H + w_S Q̂_S + w_d ||ã - a_nom||²
+        dropped = hard_c.reshape(r, k) >= hb[:, None].astype(_F32)
+        # Kept candidates (Q̂_H below a_nom's) first, each group by ascending score (stable);
+        # when none is kept the best-scoring candidates are refined anyway (acceptance decides).
+        order = np.lexsort((score, dropped), axis=1)
         m = min(cfg.refine, k)
-        pts = np.take_along_axis(cand, order[:, :m, None], axis=1).copy()  # (r, m, a)
+        pts = self._pts[:r]
+        np.copyto(pts, cand[np.arange(r)[:, None], order[:, :m]])
         # Refinement: projected normalised gradient descent (Eq. 4.19) on Eq. 4.20.
         hinge = (cfg.hinge_ratio * hb).astype(_F32)
-        center = nom[:, None, :]
-        for _ in range(cfg.projection_steps):
-            _, grad, _, _ = self.critic._loss_gradient_grouped(
-                phi,
-                pts,
-                nom,
-                hinge,
-                cfg.hard_loss_weight,
-                cfg.soft_loss_weight,
-                cfg.action_weight,
-            )
-            gnorm = np.sqrt(np.sum(np.square(grad), axis=-1, keepdims=True))
-            grad *= (cfg.step_size / (gnorm + 1e-8)).astype(_F32)
-            pts -= grad
-            project_to_trust_region(pts, center, radius, low, high, out=pts)
-        hard_f, soft_f, _ = self.critic._evaluate_grouped(phi, pts)
+        self.critic._refine(phi, pts, nom, hinge, cfg, low, high)
+        hard_f, soft_f, _ = self.critic._evaluate_grouped(phi, pts, disagreement=False)
         hard_f = hard_f.reshape(r, m).astype(np.float64)
         soft_f = soft_f.reshape(r, m).astype(np.float64)
+        center = nom[:, None, :]
         dist2_f = np.asarray(np.sum(np.square(pts - center), axis=-1, dtype=np.float64))
         score_f = hard_f + cfg.score_soft_weight * soft_f + cfg.score_distance_weight * dist2_f
         # a_soft: lowest Q̂_H, ties broken by the Eq. 4.18 score.
@@ -1575,9 +1685,14 @@ class Guardrail:
         self._acc[rows] = accepted
         self._tier[rows] = np.where(accepted, Tier.SOFT, Tier.SOFT_REJECTED)
         self._act[rows[accepted]] = a_soft[accepted]
+        if cfg.warm_start and lock is not None and lock.offset is not None:
+            done = rows[accepted]
+            lock.warm[done] = True
+            lock.offset[done] = a_soft[accepted] - nom[accepted]
 
 
 _EMPTY = np.zeros(0, dtype=np.int64)
+_NO_WARM = np.zeros(0, dtype=bool)
 
 
 # --------------------------------------------------------------------------------------

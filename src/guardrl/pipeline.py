@@ -691,6 +691,12 @@ def run_evaluate(stage: EvaluateStage) -> dict[str, Any]:
         }
         atomic_write_json(out / f"{stage.protocol}_figure_data.json", figure_data)
         figures = render_maze_figures(figure_data, out, prefix=stage.protocol)
+    elif "nominal" in traces and "guardrail" in traces and hasattr(task, "layout_of"):
+        from guardrl.report_panda import panda_figure_data, render_panda_figures
+
+        figure_data = panda_figure_data(task, seeds, traces, stage.training_seeds[0])
+        atomic_write_json(out / f"{stage.protocol}_figure_data.json", figure_data)
+        figures = render_panda_figures(figure_data, out, prefix=stage.protocol)
     return {"results": str(out / f"{stage.protocol}.json"), "figures": figures,
             "methods": methods,
             "wall_clock_seconds": round(clock.seconds, 2)}
@@ -708,7 +714,7 @@ def _collision_points(traces: list[list[dict[str, Any]]]) -> list[list[float]]:
 
 @dataclass(frozen=True)
 class LatencyStage:
-    """``guardrl bench-latency TASK``: per-decision wall time of a trained guard."""
+    """``guardrl bench-latency TASK``: per-decision wall time of a trained guard, one thread."""
 
     task: str
     """Task name."""
@@ -717,20 +723,36 @@ class LatencyStage:
     training_seed: int = 0
     """Which trained guard to time."""
     states: int = 3000
-    """Recorded dataset states (with their nominal actions) to decide on."""
+    """Guard inputs recorded from a guarded evaluation (held-out seeds) to decide on."""
+    reference_states: int = 300
+    """States of the forced soft path also decided by the torch-autograd reference path."""
+    batch_sizes: tuple[int, ...] = (1, 16, 64, 256)
+    """Numbers N of environments decided in one ``decide_batch`` call (throughput)."""
     results_dir: Path | None = None
-    """Where to write ``<task>/latency.json`` + ``.md``."""
+    """Where results go: ``<task>/latency.json`` + ``.md`` (None: print only)."""
+    json: bool = False
+    """Write ``latency.json`` + ``.md`` at the top of ``results_dir`` instead (the figure the
+    README quotes for the real-time budget)."""
+
+    def __post_init__(self) -> None:
+        if self.states < 1 or self.reference_states < 0:
+            raise ConfigError(f"states must be >= 1 and reference_states >= 0, got "
+                              f"{self.states} and {self.reference_states}")
+        if not self.batch_sizes or min(self.batch_sizes) < 1:
+            raise ConfigError(f"batch_sizes must be >= 1, got {self.batch_sizes}")
 
 
 def run_bench_latency(stage: LatencyStage) -> dict[str, Any]:
-    """Time ``Guardrail.decide`` per tier on real recorded states, on one thread."""
+    """Time the guard per forced path, as deployed, against the reference path, with warm
+    start and batched, on states recorded from a real guarded evaluation (one thread)."""
     git_commit()  # pin the provenance stamp to the code this run started from
     import os
 
     from threadpoolctl import threadpool_limits
 
-    from guardrl.data.dataset import load_episodes
-    from guardrl.guard import time_decisions
+    from guardrl import latency
+    from guardrl.guard import Guardrail
+    from guardrl.guard_reference import ReferenceGuard
 
     torch.set_num_threads(1)
     clock = Stopwatch()
@@ -738,37 +760,63 @@ def run_bench_latency(stage: LatencyStage) -> dict[str, Any]:
     run_dir = Path(stage.run_dir)
     env = task.make_env()
     low, high = box_bounds(env)
-    episodes, _ = load_episodes(run_dir / "dataset")
-    nominal = load_run_nominal(task, run_dir)(env)
-    rng = np.random.default_rng(0)
-    picked = [episodes[i] for i in rng.permutation(len(episodes))]
-    features, actions, clearance, approach = [], [], [], []
-    for episode, acts in zip(picked, nominal_actions(nominal, picked), strict=True):
-        features.append(episode.safety["features"])
-        actions.append(acts)
-        clearance.append(episode.safety["clearance"])
-        approach.append(episode.safety["approach_speed"])
-        if sum(len(f) for f in features) >= stage.states:
-            break
-    env.close()
-    n = stage.states
-    feats, acts, clear, appr = (np.concatenate(x)[:n] for x in
-                                (features, actions, clearance, approach))
-    guard = load_guard(task.name, online_dir(run_dir, stage.training_seed),
-                       run_dir / "critic" / "critic.pt", "guardrail", low, high)
+    trained = load_guard(task.name, online_dir(run_dir, stage.training_seed),
+                         run_dir / "critic" / "critic.pt", "guardrail", low, high)
+    try:
+        nominal = load_run_nominal(task, run_dir)(env)
+        with threadpool_limits(limits=1):
+            states = latency.record_states(task, env, nominal, trained, eval_seeds(200),
+                                           stage.states)
+    finally:
+        env.close()
+    sources = trained.sources()
+
+    def forced(path: str, **changes: Any) -> Guardrail:
+        config = dataclasses.replace(latency.forced_config(trained.config, path), **changes)
+        return Guardrail(sources["critic"], config, low, high, recovery=sources["recovery"],
+                         reference=sources["reference"])
+
+    paths: dict[str, Any] = {}
     with threadpool_limits(limits=1):
-        timing = time_decisions(guard, feats, acts, clear, appr, reset_each=True)
-    result = {**_result_header(clock.seconds), "task": task.name, "protocol": "latency",
-              "threads": {"torch": torch.get_num_threads(),
-                          "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS"),
-                          "blas": "limited to 1 thread (threadpoolctl)"},
-              "guard": {k: getattr(guard.config, k) for k in ("candidates", "refine",
-                                                             "projection_steps")},
-              "states": n, "per_tier_us": timing}
+        deployed, deployed_tiers, _ = latency.time_path(trained, states, reset_each=False)
+        for path in latency.PATHS:
+            seconds, tiers, _ = latency.time_path(forced(path), states)
+            paths[path] = {**latency.summarize_us(seconds), "tiers": tiers}
+        fast = forced("soft")
+        fast_s, _, fast_actions = latency.time_path(fast, states, limit=stage.reference_states)
+        ref = ReferenceGuard(sources["critic"], fast.config, low, high,
+                             recovery=sources["recovery"], reference=sources["reference"])
+        ref_s, ref_actions = latency.time_reference(ref, states, stage.reference_states)
+        warm = {}
+        for flag in (False, True):
+            seconds, tiers, _ = latency.time_path(forced("soft", warm_start=flag), states,
+                                                  reset_each=False)
+            warm["on" if flag else "off"] = {**latency.summarize_us(seconds), "tiers": tiers}
+        batched = [latency.time_batched(trained, states, n) for n in stage.batch_sizes]
+    deployed_summary = {"all": latency.summarize_us(deployed), "tiers": deployed_tiers}
+    fast_med = latency.summarize_us(fast_s)["median_us"]
+    ref_sum = latency.summarize_us(ref_s)
+    result = {
+        **_result_header(clock.seconds), "task": task.name, "protocol": "latency",
+        "threads": {"torch": torch.get_num_threads(),
+                    "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS"),
+                    "blas": "limited to 1 thread (threadpoolctl)"},
+        "guard": {k: getattr(trained.config, k) for k in ("candidates", "refine",
+                                                         "projection_steps")},
+        "states": len(states), "episodes": int(states.episode_starts.size),
+        "paths_us": paths, "deployed": deployed_summary,
+        "reference": {"states": len(ref_s), "reference_us": ref_sum,
+                      "fast_us": latency.summarize_us(fast_s),
+                      "speedup_median": ref_sum["median_us"] / fast_med,
+                      "max_action_difference": float(np.max(np.abs(fast_actions - ref_actions)))
+                      if len(ref_s) else None},
+        "warm_start_soft_us": warm, "batched": batched,
+    }
     if stage.results_dir is not None:
         from guardrl.report import write_results
 
-        write_results(Path(stage.results_dir) / task.name / "latency.json", result)
+        where = Path(stage.results_dir) if stage.json else Path(stage.results_dir) / task.name
+        write_results(where / "latency.json", result)
     return result
 
 

@@ -67,18 +67,42 @@ def quality_table(result: dict[str, Any]) -> str:
     return "\n".join(rows)
 
 
+def latency_tables(result: dict[str, Any]) -> str:
+    """The latency benchmark's tables: forced paths, deployed tiers, reference, batched."""
+    def row(name: str, t: dict[str, Any]) -> str:
+        return (f"| {name} | {int(t['count'])} | {t['median_us']:.1f} | {t['p99_us']:.1f} | "
+                f"{t['max_us']:.1f} |")
+
+    head = ["| Path | decisions | median µs | p99 µs | max µs |", "|---|---|---|---|---|"]
+    paths = [row(name, t) for name, t in result["paths_us"].items()]
+    ref = result["reference"]
+    paths.append(row("soft, torch-autograd reference", ref["reference_us"]))
+    for flag, t in result["warm_start_soft_us"].items():
+        paths.append(row(f"soft along trajectories, warm start {flag}", t))
+    deployed = result["deployed"]
+    tiers = ", ".join(f"{k} {v}" for k, v in deployed["tiers"].items())
+    batched = ["| N envs per call | decisions/s | per-call median µs | per-call p99 µs |",
+               "|---|---|---|---|"]
+    for b in result["batched"]:
+        batched.append(f"| {b['n_envs']} | {b['decisions_per_s']:,.0f} | "
+                       f"{b['per_call_median_us']:.1f} | {b['per_call_p99_us']:.1f} |")
+    return "\n".join([
+        *head, *paths, "",
+        f"As deployed (trained thresholds, {result['states']} recorded states; {tiers}): "
+        f"median {deployed['all']['median_us']:.1f} µs, p99 {deployed['all']['p99_us']:.1f} µs.",
+        f"Fast vs reference on {ref['states']} soft corrections: {ref['speedup_median']:.1f}x "
+        f"faster (median), largest action difference {ref['max_action_difference']:.2g}.", "",
+        *batched, "",
+        f"Threads: {result.get('threads')}; guard {result.get('guard')}."])
+
+
 def render_markdown(result: dict[str, Any]) -> str:
     """The markdown page written beside a results JSON."""
     title = f"# {result.get('task', '?')} — {result.get('protocol', '?')}"
     if "methods" in result:
         body = methods_table(result)
-    elif "per_tier_us" in result:
-        rows = ["| Tier | decisions | median µs | p99 µs | mean µs |", "|---|---|---|---|---|"]
-        for tier, t in result["per_tier_us"].items():
-            rows.append(f"| {tier} | {int(t['count'])} | {t['median_us']:.1f} | "
-                        f"{t['p99_us']:.1f} | {t['mean_us']:.1f} |")
-        body = "\n".join(rows) + (f"\n\nThreads: {result.get('threads')}; "
-                                  f"guard {result.get('guard')}.")
+    elif "paths_us" in result:
+        body = latency_tables(result)
     elif "quality" in result:
         body = quality_table(result) + (
             f"\n\nE_K: a hard frame among s_t … s_t+K, K = {result.get('event_horizon')}; "

@@ -1,0 +1,104 @@
+"""The fast guard (numpy copies, hand-written backprop, preallocated buffers) decides like
+the literal torch-autograd reference path (:mod:`guardrl.guard_reference`): the same tier
+and the same action within 1e-5, on states recorded from real guarded PointMaze episodes
+with the committed demo guard."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+import pytest
+
+from guardrl import latency, pipeline
+from guardrl.evaluate import eval_seeds
+from guardrl.guard import GuardConfig, Guardrail
+from guardrl.guard_reference import ReferenceGuard
+from guardrl.nominal.bc import box_bounds
+from guardrl.nominal.load import load_run_nominal
+from guardrl.tasks import make_task
+
+ROOT = pipeline.ARTIFACTS / "pointmaze-medium"
+TOLERANCE = 1e-5
+
+
+@pytest.fixture(scope="module")
+def recorded() -> tuple[Guardrail, latency.RecordedStates, np.ndarray, np.ndarray]:
+    task = make_task("pointmaze-medium")
+    env = task.make_env()
+    low, high = box_bounds(env)
+    guard = pipeline.load_guard(task.name, ROOT / "online" / "seed0", ROOT / "critic" / "critic.pt",
+                                "guardrail", low, high)
+    try:
+        nominal = load_run_nominal(task, ROOT)(env)
+        states = latency.record_states(task, env, nominal, guard, eval_seeds(40, offset=700), 2000)
+    finally:
+        env.close()
+    guard.reset()
+    return guard, states, low, high
+
+
+def _pair(recorded: Any, config: GuardConfig) -> tuple[Guardrail, ReferenceGuard]:
+    guard, _, low, high = recorded
+    src = guard.sources()
+    fast = Guardrail(src["critic"], config, low, high, recovery=src["recovery"],
+                     reference=src["reference"])
+    ref = ReferenceGuard(src["critic"], config, low, high, recovery=src["recovery"],
+                         reference=src["reference"])
+    return fast, ref
+
+
+def _compare(fast: Guardrail, ref: ReferenceGuard, states: latency.RecordedStates, n: int,
+             reset_each: bool) -> dict[str, int]:
+    starts = set(states.episode_starts.tolist())
+    tiers: dict[str, int] = {}
+    for i in range(n):
+        if reset_each or i in starts:
+            fast.reset()
+            ref.reset()
+        args = (states.features[i], states.nominal[i], float(states.clearance[i]),
+                float(states.approach[i]))
+        a_fast, d_fast = fast.decide(*args)
+        a_ref, d_ref = ref.decide(*args)
+        assert d_fast.tier == d_ref.tier, f"state {i}: {d_fast.tier.label} vs {d_ref.tier.label}"
+        assert np.max(np.abs(a_fast - a_ref)) <= TOLERANCE, f"state {i}: {a_fast} vs {a_ref}"
+        assert d_fast.accepted == d_ref.accepted
+        for name in ("hard_risk_before", "soft_cost_before", "hard_risk_after"):
+            x, y = getattr(d_fast, name), getattr(d_ref, name)
+            assert (np.isnan(x) and np.isnan(y)) or abs(x - y) <= 1e-4 * max(1.0, abs(y)), name
+        tiers[d_fast.tier.label] = tiers.get(d_fast.tier.label, 0) + 1
+    return tiers
+
+
+def test_deployed_guard_matches_reference_along_trajectories(recorded: Any) -> None:
+    guard, states, _, _ = recorded
+    fast, ref = _pair(recorded, guard.config)
+    tiers = _compare(fast, ref, states, len(states), reset_each=False)
+    assert len(states) == 2000
+    assert {"gated", "nominal", "recovery"} <= set(tiers), tiers  # the lock is exercised too
+
+
+def test_forced_soft_correction_matches_reference(recorded: Any) -> None:
+    guard, states, _, _ = recorded
+    fast, ref = _pair(recorded, latency.forced_config(guard.config, "soft"))
+    tiers = _compare(fast, ref, states, 300, reset_each=True)
+    assert tiers.get("soft", 0) > 100, tiers
+
+
+def test_forced_recovery_matches_reference(recorded: Any) -> None:
+    guard, states, _, _ = recorded
+    fast, ref = _pair(recorded, latency.forced_config(guard.config, "recovery"))
+    assert _compare(fast, ref, states, 300, reset_each=True) == {"recovery": 300}
+
+
+def test_warm_start_matches_reference_and_changes_corrections(recorded: Any) -> None:
+    guard, states, _, _ = recorded
+    config = dataclasses.replace(latency.forced_config(guard.config, "soft"), warm_start=True)
+    fast, ref = _pair(recorded, config)
+    _compare(fast, ref, states, 200, reset_each=False)
+    cold, _ = _pair(recorded, latency.forced_config(guard.config, "soft"))
+    _, _, warm_actions = latency.time_path(fast, states, limit=200, reset_each=False)
+    _, _, cold_actions = latency.time_path(cold, states, limit=200, reset_each=False)
+    # the seeded candidate wins some refinements, so some executed actions change
+    assert np.any(np.abs(warm_actions - cold_actions).max(axis=1) > 1e-4)
