@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
-import onnxruntime as ort
 import pytest
 import torch
 
@@ -18,6 +18,8 @@ from guardrl import bundle, pipeline
 from guardrl.critic import load_critic
 from guardrl.onnx_export import export_onnx
 from guardrl.recovery import RecoveryActor, RecoveryConfig
+
+ort = pytest.importorskip("onnxruntime", reason="the optional extra guardrl[onnx]")
 
 ROOT = pipeline.ARTIFACTS / "pointmaze-medium"
 ONLINE = ROOT / "online" / "seed0"
@@ -31,7 +33,7 @@ def onnx_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def session(path: Path) -> ort.InferenceSession:
+def session(path: Path) -> Any:
     options = ort.SessionOptions()
     options.intra_op_num_threads = 1
     return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])

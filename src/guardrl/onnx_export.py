@@ -38,6 +38,7 @@ import torch
 from torch import Tensor, nn
 
 from guardrl.bundle import Bundle, read_bundle
+from guardrl.errors import ConfigError
 from guardrl.io import atomic_write_bytes, atomic_write_json
 
 __all__ = ["OPSET", "RecoveryGraph", "TwinCriticGraph", "export_onnx"]
@@ -147,6 +148,12 @@ def export_onnx(bundle: Bundle | Path | str, out_dir: Path | str) -> dict[str, P
 
     Returns ``{"critic": path, ["reference_critic": path,] ["recovery": path,] "guard": path}``.
     """
+    import importlib.util
+
+    missing = [m for m in ("onnx", "onnxscript") if importlib.util.find_spec(m) is None]
+    if missing:
+        raise ConfigError(f"ONNX export needs the packages {missing}; install the extra with "
+                          "`pip install -e '.[onnx]'`")
     if not isinstance(bundle, Bundle):
         bundle = read_bundle(bundle)
     out = Path(out_dir)
