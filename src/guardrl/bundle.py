@@ -17,9 +17,11 @@ with any zip library and numpy, and never unpickled:
 :func:`export_bundle` writes the numpy copies a :class:`~guardrl.guard.Guardrail` decides
 with, so :func:`load` rebuilds a guard that takes the same decisions as a freshly built
 guard from the same networks, bit for bit (same tiers, same actions, same candidate draws
-from ``GuardConfig.seed``). Loading imports :mod:`guardrl.guard` and numpy only: none of
-the training code (critic and Recovery trainers and losses, online learning, data
-collection, the pipeline). Bad files raise the specific errors of :mod:`guardrl.errors`:
+from ``GuardConfig.seed``). Of guardrl, loading imports only this module,
+:mod:`guardrl.guard`, :mod:`guardrl.io` and :mod:`guardrl.errors`: none of the training code
+(critic and Recovery trainers and losses, online learning, data collection, the pipeline,
+the CLI); ``tests/test_bundle.py`` checks it in a fresh interpreter. Bad files raise the
+specific errors of :mod:`guardrl.errors`:
 :class:`~guardrl.errors.BundleTruncatedError`, :class:`~guardrl.errors.NotABundleError`,
 :class:`~guardrl.errors.BundleVersionError`; a guard used with a task or env whose features
 or action box differ raises :class:`~guardrl.errors.SpecMismatchError`.
