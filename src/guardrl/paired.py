@@ -422,3 +422,66 @@ def protocol_agreement(paired: dict[str, Any], official: dict[str, Any],
                 worst = max(worst, abs(b - a))
         table[method] = row
     return {"rows": table, "max_abs_difference_success_hard": worst}
+
+
+def write_agreement(results_dir: Path, task_name: str) -> dict[str, Any]:
+    """Table 5.6 from the two protocol JSONs on disk: ``protocol_agreement.json`` / ``.md``."""
+    import json
+
+    out = Path(results_dir) / task_name
+    paired = json.loads((out / "paired.json").read_text())
+    official = json.loads((out / "mt1_official.json").read_text())
+    table = protocol_agreement(paired, official)
+    result = {"task": task_name, "protocol": "protocol_agreement",
+              "sources": {"paired": paired["git_commit"], "mt1_official": official["git_commit"]},
+              "instances": {"paired": paired["instances"], "mt1_official": official["instances"]},
+              **table}
+    lines = [f"# {task_name} — the two evaluation protocols (Table 5.6)", "",
+             f"| Metric | MT1 official ({official['instances']}) Nominal | Ours "
+             f"| Paired ({paired['instances']}) Nominal | Ours |", "|---|---|---|---|---|"]
+    rows = table["rows"]
+    for key, title in (("task_success", "Task success"), ("hard_frame_ratio", "Hard-frame ratio"),
+                       ("cf_success", "Collision-free success")):
+        if "nominal" in rows and "guardrail" in rows:
+            n, g = rows["nominal"][key], rows["guardrail"][key]
+            lines.append(f"| {title} | {n['mt1_official']:.3f} | {g['mt1_official']:.3f} "
+                         f"| {n['paired']:.3f} | {g['paired']:.3f} |")
+    lines += ["", "Largest protocol difference in task success / hard-frame ratio: "
+              f"{table['max_abs_difference_success_hard']:.3f}.", ""]
+    atomic_write_json(out / "protocol_agreement.json", result)
+    atomic_write_bytes(out / "protocol_agreement.md", "\n".join(lines).encode())
+    return result
+
+
+def reproduce_protocols(task_name: str, run_dir: Path, results_dir: Path, training_seed: int,
+                        recovery_rl_steps: int | None, progress: bool,
+                        timed: Any) -> dict[str, Any]:
+    """The Meta-World part of ``guardrl reproduce``: threshold calibration, Recovery RL
+    (skipped when trained), the paired and official protocols, the agreement table."""
+    from guardrl import presets
+    from guardrl.calibrate import run_calibrate
+    from guardrl.pipeline import run_train_recovery_rl
+
+    out = Path(results_dir) / task_name
+    if not (out / "threshold_calibration.json").is_file():
+        timed("calibrate-thresholds", run_calibrate, dataclasses.replace(
+            presets.calibration_stage(task_name), results_dir=results_dir, progress=progress))
+    rrl = presets.recovery_rl_stage(task_name)
+    config = dataclasses.replace(rrl.recovery_rl, seed=training_seed, **(
+        {} if recovery_rl_steps is None else {"total_steps": recovery_rl_steps}))
+    summary = Path(run_dir) / "recovery_rl" / f"seed{training_seed}" / "summary.json"
+    if not summary.is_file():
+        timed("train-recovery-rl", run_train_recovery_rl, dataclasses.replace(
+            rrl, run_dir=run_dir, recovery_rl=config, progress=progress))
+    base = dataclasses.replace(presets.paired_stage(task_name), run_dir=run_dir,
+                               results_dir=results_dir, training_seed=training_seed,
+                               progress=progress)
+    evaluation = timed("evaluate-paired", run_paired, base)
+    timed("evaluate-mt1-official", run_paired,
+          dataclasses.replace(base, protocol="mt1_official", instances=OFFICIAL, figures=False))
+    write_agreement(results_dir, task_name)
+    return evaluation
+
+
+OFFICIAL = 50
+"""Instances of the official MT1 protocol (the 50 tasks of ``Meta-World/MT1``)."""

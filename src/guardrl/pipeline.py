@@ -840,6 +840,9 @@ class ReproduceStage:
     """SAC + HER training steps of an RL-trained nominal (None: the preset's, Table B.5)."""
     episodes: int = 100
     """Held-out evaluation episodes per training seed."""
+    recovery_rl_steps: int | None = None
+    """Online steps of the Recovery RL baseline where reproduce trains it (Meta-World;
+    None: the preset's)."""
     results_dir: Path = Path("results")
     """Where the results JSON, tables and figures go."""
     progress: bool = True
@@ -899,9 +902,16 @@ def run_reproduce(stage: ReproduceStage, say: Any = None) -> dict[str, Any]:
         timed(f"train-guard seed {seed}", run_train_guard, dataclasses.replace(
             base, run_dir=run_dir, progress=stage.progress,
             online=dataclasses.replace(base.online, total_steps=stage.online_steps, seed=seed)))
-    evaluation = timed("evaluate", run_evaluate, dataclasses.replace(
-        presets.evaluate_stage(task), run_dir=run_dir, training_seeds=stage.training_seeds,
-        episodes=stage.episodes, results_dir=stage.results_dir, progress=stage.progress))
+    if task == presets.METAWORLD:  # calibration, Recovery RL, paired + official protocols
+        from guardrl.paired import reproduce_protocols
+
+        evaluation = reproduce_protocols(task, run_dir, stage.results_dir,
+                                         stage.training_seeds[0], stage.recovery_rl_steps,
+                                         stage.progress, timed)
+    else:
+        evaluation = timed("evaluate", run_evaluate, dataclasses.replace(
+            presets.evaluate_stage(task), run_dir=run_dir, training_seeds=stage.training_seeds,
+            episodes=stage.episodes, results_dir=stage.results_dir, progress=stage.progress))
     timed("bench-latency", run_bench_latency, dataclasses.replace(
         presets.latency_stage(task), run_dir=run_dir, training_seed=stage.training_seeds[0],
         results_dir=stage.results_dir))

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from guardrl.baselines.recovery_rl import RecoveryRLConfig
 from guardrl.calibrate import CalibrationStage
 from guardrl.critic import CriticConfig
 from guardrl.data.collect import CollectConfig
@@ -185,7 +186,11 @@ def latency_stage(task_name: str) -> LatencyStage:
 
 
 def recovery_rl_stage(task_name: str) -> RecoveryRLStage:
-    """Recovery RL baseline with Table C.2's values."""
+    """Recovery RL baseline with Table C.2's values (Meta-World: 200k steps, Table B.6's
+    training protocol that Recovery RL is aligned with)."""
+    if task_name == METAWORLD:
+        return RecoveryRLStage(task=task_name, run_dir=RUNS / task_name,
+                               recovery_rl=RecoveryRLConfig(total_steps=200_000))
     return RecoveryRLStage(task=task_name, run_dir=RUNS / task_name)
 
 
