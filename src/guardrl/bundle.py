@@ -433,8 +433,15 @@ def read_bundle(path: str | os.PathLike[str]) -> Bundle:
         raise BundleError(f"guard bundle {path}: expected a 'critic' network in the header, "
                           f"got {sorted(networks) if isinstance(networks, dict) else networks!r}")
 
+    def field(name: str, key: str) -> Any:
+        try:
+            return networks[name][key]
+        except (KeyError, TypeError) as exc:
+            raise BundleError(f"guard bundle {path}: expected network {name!r} with a "
+                              f"{key!r} entry in the header, got {networks[name]!r}") from exc
+
     def layers(name: str) -> tuple[list[np.ndarray], list[np.ndarray]]:
-        n = int(networks[name]["layers"])
+        n = int(field(name, "layers"))
         try:
             return ([arrays[f"{name}/layer{l}.weight"] for l in range(n)],
                     [arrays[f"{name}/layer{l}.bias"] for l in range(n)])
@@ -446,7 +453,7 @@ def read_bundle(path: str | os.PathLike[str]) -> Bundle:
     if "recovery" in networks:
         weights, biases = layers("recovery")
         recovery = {"weights": weights, "biases": biases,
-                    "scale": float(networks["recovery"]["scale"]),
+                    "scale": float(field("recovery", "scale")),
                     "low": arrays.get("recovery/low"), "high": arrays.get("recovery/high")}
     return Bundle(spec=spec, config=config, critic=layers("critic"),
                   reference=layers("reference") if "reference" in networks else None,
