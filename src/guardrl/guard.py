@@ -1152,6 +1152,17 @@ def _actor_box(actor: nn.Module) -> tuple[np.ndarray | None, np.ndarray | None]:
 _HB, _SB, _HA, _SA, _DIS = range(5)
 
 
+def _check_vector(name: str, array: np.ndarray, size: int) -> None:
+    """:func:`guardrl.io.check_finite` for a (size,) vector, with a cheap common case."""
+    if (
+        array.shape == (size,)
+        and array.dtype.kind in "fiu"
+        and math.isfinite(float(np.add.reduce(array, dtype=np.float64)))
+    ):
+        return
+    check_finite(name, array, (size,))  # raises with the details (or passes on overflow)
+
+
 def _scalar(name: str, value: object) -> float:
     if isinstance(value, float | int | np.floating | np.integer) and not isinstance(value, bool):
         v = float(value)
@@ -1229,6 +1240,8 @@ class Guardrail:
         """Upper corner of the action box (float64)."""
         self._low32 = low.astype(_F32)
         self._high32 = high.astype(_F32)
+        self._box_low = low - BOX_TOLERANCE
+        self._box_high = high + BOX_TOLERANCE
         self._recovery_src: nn.Module | None = None
         self.recovery: NumpyRecovery | None = None
         if recovery is not None:
@@ -1295,6 +1308,7 @@ class Guardrail:
         self._trig = np.empty((capacity, 3), dtype=bool)
         self._acc = np.empty(capacity, dtype=bool)
         self._lsteps = np.empty(capacity, dtype=np.int64)
+        self._rec_out = np.empty((capacity, a), dtype=_F32)
 
     def sources(self) -> dict[str, nn.Module | None]:
         """The torch modules this guard copied (``critic``, ``reference``, ``recovery``);
@@ -1374,9 +1388,10 @@ class Guardrail:
         phi = np.asarray(features)
         nom = np.asarray(nominal_action)
         try:
-            check_finite("features", phi, (f,))
-            check_finite("nominal_action", nom, (a,))
-            self._check_box(nom)
+            _check_vector("features", phi, f)
+            _check_vector("nominal_action", nom, a)
+            if (nom < self._box_low).any() or (nom > self._box_high).any():
+                self._check_box(nom)
             clr = _scalar("clearance", clearance)
             app = _scalar("approach_speed", approach_speed)
         except InvalidInputError as exc:
@@ -1532,20 +1547,26 @@ class Guardrail:
             )
 
     def _cascade(self, n: int, lock: RecoveryLock | None) -> None:
-        """The decision cascade (Eqs. 4.12-4.22) for the first ``n`` loaded states."""
+        """The decision cascade (Eqs. 4.12-4.22) for the first ``n`` loaded states.
+
+        The numerics are batched (one critic pass at ``a_nom`` for every state that passes
+        the gate, soft corrections in chunks, one Recovery Actor pass); the branching is a
+        plain loop over the states, which for B = 1 costs far less than mask arithmetic.
+        """
         cfg = self.config
         self._last_n = n
         phi, nom = self._phi[:n], self._nom[:n]
-        clr, app = self._clr[:n], self._app[:n]
-        np.clip(nom, self._low32, self._high32, out=nom)  # within BOX_TOLERANCE already
+        np.maximum(nom, self._low32, out=nom)  # within BOX_TOLERANCE already
+        np.minimum(nom, self._high32, out=nom)
         act, tiers = self._act[:n], self._tier[:n]
-        recf, trig = self._recf[:n], self._trig[:n]
+        recf, trig, lsteps = self._recf[:n], self._trig[:n], self._lsteps[:n]
         np.copyto(act, nom)
         tiers.fill(Tier.NOMINAL)
         recf.fill(np.nan)
         trig.fill(False)
         self._acc[:n] = False
-        self._lsteps[:n] = 0
+        lsteps.fill(0)
+        clr, app = self._clr[:n].tolist(), self._app[:n].tolist()
 
         warm = _NO_WARM
         if cfg.warm_start and lock is not None:
@@ -1553,73 +1574,82 @@ class Guardrail:
                 lock.offset = np.zeros((len(lock), self.action_dim), dtype=_F32)
             warm = lock.warm.copy()
             lock.warm[:] = False
-        # 0. Recovery lock (hysteresis): release on clearance >= exit or max lock length.
-        held = _EMPTY
-        if lock is not None and lock.active.any():
-            release = lock.active & (
-                (clr >= cfg.recovery_exit) | (lock.steps >= cfg.recovery_max_lock)
-            )
-            lock.active[release] = False
-            lock.steps[release] = 0
-            held = np.flatnonzero(lock.active)
-            lock.steps[held] += 1
-            tiers[held] = Tier.RECOVERY
-            self._lsteps[held] = lock.steps[held]
-            free = ~lock.active
-            gated = free & (app <= cfg.approach_threshold)
-            rows = np.flatnonzero(free & ~gated)
-        else:
-            gated = app <= cfg.approach_threshold
-            rows = np.flatnonzero(~gated)
-        # 1. Directional gate (Eq. 4.12): a_nom, no critic evaluation.
-        tiers[gated] = Tier.GATED
-        emergency = _EMPTY
-        if rows.size:
+        recovery_rows: list[int] = []
+        rows: list[int] = []
+        locked = lock is not None and bool(lock.active.any())
+        for i in range(n):
+            # 0. Recovery lock (hysteresis): release on clearance >= exit or max lock length.
+            if locked and lock is not None and lock.active[i]:
+                if clr[i] >= cfg.recovery_exit or lock.steps[i] >= cfg.recovery_max_lock:
+                    lock.active[i] = False
+                    lock.steps[i] = 0
+                else:
+                    lock.steps[i] += 1
+                    tiers[i] = Tier.RECOVERY
+                    lsteps[i] = lock.steps[i]
+                    recovery_rows.append(i)
+                    continue
+            # 1. Directional gate (Eq. 4.12): a_nom, no critic evaluation.
+            if app[i] <= cfg.approach_threshold:
+                tiers[i] = Tier.GATED
+            else:
+                rows.append(i)
+        soft_rows: list[int] = []
+        if rows:
             # 2. Current critic at a_nom (Eqs. 4.6-4.7).
-            hard, soft, dis = self.critic._evaluate_grouped(phi[rows], nom[rows][:, None, :])
-            recf[rows, _HB] = hard
-            recf[rows, _SB] = soft
-            recf[rows, _DIS] = dis
-            hb, sb, ub = recf[rows, _HB], recf[rows, _SB], recf[rows, _DIS]
-            # 3. Emergency Recovery (Eq. 4.13) on the reference critic.
-            is_em = np.zeros(rows.size, dtype=bool)
-            if cfg.recovery and self.recovery is not None:
-                near = clr[rows] < cfg.recovery_enter
-                if near.any():
-                    sel = rows[near]
-                    if self.reference is self.critic:
-                        ref = hb[near]
-                    else:
-                        ref = self.reference._evaluate_grouped(phi[sel], nom[sel][:, None, :])[0]
-                    is_em[near] = ref >= cfg.recovery_threshold
-                    emergency = rows[is_em]
-                    tiers[emergency] = Tier.RECOVERY
+            every = len(rows) == n
+            sel = np.asarray(rows) if not every else None
+            p_rows = phi if sel is None else phi[sel]
+            a_rows = nom if sel is None else nom[sel]
+            hard, soft, dis = (v.tolist() for v in
+                               self.critic._evaluate_grouped(p_rows, a_rows[:, None, :]))
+            # 3. Emergency Recovery (Eq. 4.13) needs the reference critic near obstacles.
+            use_recovery = cfg.recovery and self.recovery is not None
+            near = [j for j, i in enumerate(rows) if use_recovery and clr[i] < cfg.recovery_enter]
+            ref: dict[int, float] = {}
+            if near:
+                if self.reference is self.critic:
+                    ref = {j: hard[j] for j in near}
+                else:
+                    picked = np.asarray([rows[j] for j in near])
+                    values = self.reference._evaluate_grouped(
+                        phi[picked], nom[picked][:, None, :], disagreement=False)[0].tolist()
+                    ref = dict(zip(near, values, strict=True))
+            for j, i in enumerate(rows):
+                hb, sb, ub = hard[j], soft[j], dis[j]
+                recf[i, _HB] = hb
+                recf[i, _SB] = sb
+                recf[i, _DIS] = ub
+                # 4. Triggers (Eqs. 4.14-4.17), recorded for an emergency too.
+                c1 = hb >= cfg.hard_high
+                c2 = hb >= cfg.hard_low and sb >= cfg.soft_threshold
+                c3 = ub >= cfg.uncertainty_threshold
+                trig[i] = (c1, c2, c3)
+                if j in ref and ref[j] >= cfg.recovery_threshold:
+                    tiers[i] = Tier.RECOVERY
+                    lsteps[i] = 1
                     if lock is not None:
-                        lock.active[emergency] = True
-                        lock.steps[emergency] = 1
-                        self._lsteps[emergency] = 1
-            # 4. Triggers (Eqs. 4.14-4.17).
-            c1 = hb >= cfg.hard_high
-            c2 = (hb >= cfg.hard_low) & (sb >= cfg.soft_threshold)
-            c3 = ub >= cfg.uncertainty_threshold
-            trig[rows, 0], trig[rows, 1], trig[rows, 2] = c1, c2, c3
-            plain = ~is_em
-            recf[rows[plain], _HA] = hb[plain]
-            recf[rows[plain], _SA] = sb[plain]
-            # 5.-6. Soft correction and acceptance.
-            if cfg.soft_correction:
-                todo = rows[plain & (c1 | c2 | c3)]
-                for start in range(0, todo.size, _SOFT_CHUNK):
-                    self._soft_correct(todo[start : start + _SOFT_CHUNK], lock, warm)
+                        lock.active[i] = True
+                        lock.steps[i] = 1
+                    recovery_rows.append(i)
+                    continue
+                recf[i, _HA] = hb
+                recf[i, _SA] = sb
+                if cfg.soft_correction and (c1 or c2 or c3):
+                    soft_rows.append(i)
+        # 5.-6. Soft correction and acceptance, in chunks.
+        for start in range(0, len(soft_rows), _SOFT_CHUNK):
+            self._soft_correct(np.asarray(soft_rows[start : start + _SOFT_CHUNK]), lock, warm)
         # Recovery action (Eq. 4.22) for locked and emergency states.
-        rec_rows = np.concatenate([held, emergency]) if held.size else emergency
-        if rec_rows.size:
+        if recovery_rows:
             if self.recovery is None:  # a lock can only exist with an actor; be explicit
                 raise InvalidInputError("lock: Recovery is locked but the guard has no actor")
-            out = np.empty((rec_rows.size, self.action_dim), dtype=_F32)
-            self.recovery._act(phi[rec_rows], nom[rec_rows], out)
-            np.clip(out, self._low32, self._high32, out=out)
-            act[rec_rows] = out
+            picked = np.asarray(recovery_rows)
+            out = self._rec_out[: picked.size]
+            self.recovery._act(phi[picked], nom[picked], out)
+            np.maximum(out, self._low32, out=out)
+            np.minimum(out, self._high32, out=out)
+            act[picked] = out
 
     def _soft_correct(self, rows: np.ndarray, lock: RecoveryLock | None, warm: np.ndarray) -> None:
         """Soft correction (Eqs. 4.18-4.21) for a chunk of triggered states ``rows``.
