@@ -427,8 +427,10 @@ VARIANTS = {
     "guardrail": {"soft_correction": True, "recovery": True},
     "soft_only": {"soft_correction": True, "recovery": False},
     "recovery_only": {"soft_correction": False, "recovery": True},
+    "guardrail_warm": {"soft_correction": True, "recovery": True, "warm_start": True},
 }
-"""The ablation variants of Table 5.3: switches of one guard."""
+"""The ablation variants of Table 5.3 (switches of one guard), and the full guard with the
+warm start of Sec. 6.3 (:attr:`GuardConfig.warm_start`)."""
 
 
 @dataclass(frozen=True)
