@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test demo lint venv clean bench-alloc bench-pointmaze bench-pointmaze-medium bench-pointmaze-large \
+.PHONY: test demo lint venv clean bench-alloc bench-latency bench-pointmaze bench-pointmaze-medium bench-pointmaze-large \
 	bench-guard-pointmaze-medium bench-guard-pointmaze-large \
 	bench-baselines-pointmaze-medium bench-baselines-pointmaze-large
 
@@ -64,6 +64,13 @@ bench-baselines-pointmaze-medium bench-baselines-pointmaze-large: bench-baseline
 		--methods nominal guardrail --no-progress
 	if [ "$*" = large ]; then OMP_NUM_THREADS=1 $(BIN)/guardrl evaluate pointmaze-large-narrow \
 		--methods nominal guardrail --no-progress; fi
+
+# The real-time budget (Issue 7): per-decision time of the trained Medium guard on one
+# thread, per forced path (gated / no trigger / soft correction / Recovery), against the
+# torch-autograd reference path, with warm start, and batched throughput
+# (-> results/latency.json). Needs runs/pointmaze-medium from bench-guard-pointmaze-medium.
+bench-latency: $(STAMP)
+	OMP_NUM_THREADS=1 $(BIN)/guardrl bench-latency pointmaze-medium --json
 
 # Heap memory per guard decision (leak check + transient peak), from the demo artifacts.
 bench-alloc: $(STAMP)
