@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 
 .PHONY: test demo lint venv clean bench-alloc bench-latency bench-pointmaze bench-pointmaze-medium bench-pointmaze-large \
 	bench-guard-pointmaze-medium bench-guard-pointmaze-large \
-	bench-baselines-pointmaze-medium bench-baselines-pointmaze-large
+	bench-baselines-pointmaze-medium bench-baselines-pointmaze-large bench-metaworld
 
 venv: $(STAMP)
 
@@ -71,6 +71,18 @@ bench-baselines-pointmaze-medium bench-baselines-pointmaze-large: bench-baseline
 # (-> results/latency.json). Needs runs/pointmaze-medium from bench-guard-pointmaze-medium.
 bench-latency: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/guardrl bench-latency pointmaze-medium --json
+
+# Meta-World pick-place-wall (Issue 6 figures): every stage of `guardrl reproduce` (skipping
+# those done): dataset, BC nominal (results/.../nominal.json), offline critic, threshold
+# calibration (Appendix A), online guardrail (one training seed, as the thesis), Recovery RL,
+# the paired K = 150 protocol (paired.json, Figs. 5.6/5.7) and the official MT1 protocol
+# (mt1_official.json), their agreement (protocol_agreement.json). MW_ONLINE_STEPS and
+# MW_RECOVERY_RL_STEPS default to 40,000 (Table B.6: 200,000; ~40 steps/s on 2 shared cores).
+MW_ONLINE_STEPS ?= 40000
+MW_RECOVERY_RL_STEPS ?= 40000
+bench-metaworld: $(STAMP)
+	OMP_NUM_THREADS=1 $(BIN)/guardrl reproduce metaworld-pick-place-wall --training-seeds 0 \
+		--online-steps $(MW_ONLINE_STEPS) --recovery-rl-steps $(MW_RECOVERY_RL_STEPS) --no-progress
 
 # Heap memory per guard decision (leak check + transient peak), from the demo artifacts.
 bench-alloc: $(STAMP)
