@@ -251,3 +251,17 @@ def test_calibration_command_writes_checks(tmp_path) -> None:  # type: ignore[no
     assert result["policies"]["wall"]["hard"]["frame_fraction"] == 0.0
     assert set(summary["checks"]) == set(result["checks"])
     assert Path(summary["figure"]).is_file()
+
+
+def test_contingency_bootstrap_and_agreement_by_hand() -> None:
+    from guardrl.paired import bootstrap_ci, contingency, protocol_agreement
+
+    table = contingency(np.array([1, 1, 0, 0, 1]), np.array([1, 0, 1, 1, 1]))
+    assert table == {"both_succeed": 2, "only_nominal": 1, "only_other": 2, "both_fail": 0}
+    assert bootstrap_ci(np.ones(20), 100) == (1.0, 1.0)
+    low, high = bootstrap_ci(np.r_[np.zeros(50), np.ones(50)], 2000)
+    assert 0.38 < low < 0.5 < high < 0.62  # ± 1.96·0.05 around 0.5
+    row = {"task_success": 0.9, "hard_frame_ratio": 0.3, "cf_success": 0.1}
+    other = {"task_success": 0.92, "hard_frame_ratio": 0.27, "cf_success": 0.2}
+    agreement = protocol_agreement({"methods": {"nominal": other}}, {"methods": {"nominal": row}})
+    assert agreement["max_abs_difference_success_hard"] == pytest.approx(0.03)
