@@ -389,7 +389,7 @@ def test_cli_export(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert cli.main(["export", TASK, "--run-dir", str(tmp_path / "nowhere")]) == 1
     assert "no trained guard in" in capsys.readouterr().err
     assert cli.main(["export", TASK, "--run-dir", str(ROOT), "--variant", "hard_only"]) == 1
-    assert ("export: variant must be one of guardrail, soft_only, recovery_only, got "
+    assert (f"export: variant must be one of {', '.join(pipeline.VARIANTS)}, got "
             "'hard_only'") in capsys.readouterr().err
 
 
