@@ -52,7 +52,8 @@ class SACHERConfig:
     gamma: float = 0.95
     """Discount γ."""
     learning_starts: int = 1_000
-    """Steps of random actions before the first update."""
+    """Steps of random actions before the first update; HER samples only finished
+    episodes, so this must exceed one episode (200 steps on Panda)."""
     log_std: float = -1.0
     """Fixed actor log σ of the frozen nominal's ``sample`` (in half-box units)."""
     checkpoint_every: int = 5_000

@@ -6,9 +6,10 @@ reach: the end effector first reaches goal A, then goal B, each within 0.05 m; s
 in [−0.01, 0.01]³ m per step; the env divides them by panda-gym's 0.05 m action scale
 before handing them to :class:`panda_gym.envs.robots.panda.Panda`. Two fixed, physical
 plates (depth 0.12 m along x, thickness 0.02 m along y, height 0.40 m, standing on the
-table) form a 0.28 m passage placed between A and B, laterally offset from the straight
-A→B line by up to :data:`PASSAGE_OFFSET`, so a straight reach runs through the passage
-close to one plate (or into it).
+table) form a 0.28 m passage between A and B whose axis points radially away from the
+robot's base; B lies on the passage's lane and A up to :data:`PASSAGE_OFFSET` across it,
+so a straight A→B reach enters the passage close to one plate (a straight-line policy
+comes within ε_coll in about 60% of episodes, the scripted expert in about 7%).
 
 The env's observation is the 15-D flat vector of Table A.2,
 ``[p_ee, v_ee, goal, goal − p_ee, passage − p_ee]`` (positions in m, velocity in m/s, goal
@@ -19,8 +20,9 @@ it into the goal-conditioned dictionary SB3's HER needs (a 9-D ``observation``
 dictionary runs on the flat observation.
 
 The hand is yawed by 90° (fingers along the passage) so its 0.07 m side faces the plates;
-the wrist (link 6, ~0.19 m across) then limits the clearance in the centre of the passage
-to about 0.045 m per side.
+the forearm (~0.16 m across) then limits the clearance in the centre of the passage to
+about 0.05 m per side, and a straight reach offset by more than ~3 cm from the centre
+comes within ε_coll of a plate.
 
 Geometry (Sec. 4.2, Appendix A.2): PyBullet closest-point queries between the distal and
 gripper links (:data:`SAFETY_LINKS`) and both plates; d_obs is the minimum signed distance
@@ -58,22 +60,27 @@ PLATE_HALF_EXTENTS = np.array([0.06, 0.01, 0.20])
 """Half of (depth along x, thickness along y, height) = (0.12, 0.02, 0.40) m (Table A.2)."""
 PASSAGE_GAP = 0.28
 """Free width between the two plates' inner faces, in m (Table A.2)."""
-PASSAGE_OFFSET = 0.14
-"""Largest lateral offset of the passage centre from the straight A→B line, in m."""
+PASSAGE_OFFSET = 0.15
+"""Largest lateral offset of goal A from the passage's lane, in m."""
+PASSAGE_LANE = -0.03
+"""Lateral position (along w) of the end effector that centres the arm in the passage: the
+forearm's elbow housing bulges ~0.125 m to the +w side and ~0.07 m to the −w side."""
 COLLISION_DISTANCE = 0.02
 """ε_coll (Table A.2)."""
 SAFE_DISTANCE = 0.08
 """d_safe (Table A.2): the soft-safety distance, used as the active range R of c_pot."""
-GOAL_DISTANCE_SCALE = 0.3
-"""d_goal,norm = d_goal / this (the A→B distance is about 0.3 m)."""
-SAFETY_LINKS = (5, 6, 8, 9, 10)
-"""Panda links queried for clearance: the distal links 5 (forearm end), 6 (wrist), and the
-gripper: 8 (hand), 9, 10 (fingers). The elbow (link 4) is not a distal link."""
+GOAL_DISTANCE_SCALE = 0.4
+"""d_goal,norm = d_goal / this (the A→B distance is about 0.4 m)."""
+SAFETY_LINKS = (4, 5, 6, 8, 9, 10)
+"""Panda links queried for clearance (PyBullet link indices): the distal links 4, 5, 6
+(URDF ``panda_link5`` the forearm, ``panda_link6``, ``panda_link7`` the wrist) and the
+gripper: 8 (hand), 9, 10 (fingers). The forearm is the widest (about ±0.09 m across the
+passage), so it limits the clearance in the passage's centre to about 0.05 m."""
 QUERY_RANGE = 0.5
 """Closest-point search radius, in m; farther plates report this clearance."""
 BASE_POSITION = np.array([-0.6, 0.0, 0.0])
 """The robot's base, as in panda-gym's own tasks."""
-START_EE = np.array([-0.14, 0.0, 0.45])
+START_EE = np.array([-0.24, 0.0, 0.45])
 """Where the end effector starts every episode: above the plates' tops (0.40 m)."""
 HAND_YAW = np.pi / 2
 """The hand's yaw about the vertical, applied to panda-gym's pointing-down orientation."""
@@ -116,7 +123,8 @@ def _make_robot(sim: Any) -> Any:
 
 @dataclass(frozen=True)
 class Layout:
-    """One episode's goals and passage."""
+    """One episode's goals and passage. The passage's axis points radially away from the
+    robot's base, so the forearm runs along the plates rather than across them."""
 
     goal_a: np.ndarray
     goal_b: np.ndarray
@@ -124,21 +132,54 @@ class Layout:
     """Centre of the passage (x, y) at the plates' mid-height."""
 
     @property
+    def axis(self) -> np.ndarray:
+        """u: unit vector along the passage (horizontal, away from the base)."""
+        return passage_axis(self.passage)
+
+    @property
+    def lateral(self) -> np.ndarray:
+        """w: unit vector across the passage (u turned by +90° about z)."""
+        u = self.axis
+        return np.array([-u[1], u[0], 0.0])
+
+    @property
+    def yaw(self) -> float:
+        """The plates' yaw about z (their depth runs along u)."""
+        u = self.axis
+        return float(np.arctan2(u[1], u[0]))
+
+    @property
     def plate_centres(self) -> tuple[np.ndarray, np.ndarray]:
-        offset = np.array([0.0, PASSAGE_GAP / 2 + PLATE_HALF_EXTENTS[1], 0.0])
+        offset = (PASSAGE_GAP / 2 + PLATE_HALF_EXTENTS[1]) * self.lateral
         return self.passage - offset, self.passage + offset
 
 
+def passage_axis(passage: np.ndarray) -> np.ndarray:
+    """The unit vector from the robot's base toward ``passage``, in the horizontal plane."""
+    direction = np.array([passage[0] - BASE_POSITION[0], passage[1] - BASE_POSITION[1], 0.0])
+    return direction / np.linalg.norm(direction)
+
+
 def sample_layout(rng: np.random.Generator) -> Layout:
-    """A at x ∈ [−0.17, −0.11]; B = A + (0.30 ± 0.02, ±0.03, ±0.04); the passage centred
-    halfway in x and offset laterally from the straight A→B line by U(−0.14, 0.14) m."""
-    goal_a = np.array([rng.uniform(-0.17, -0.11), rng.uniform(-0.10, 0.10),
-                       rng.uniform(0.12, 0.22)])
-    goal_b = goal_a + np.array([rng.uniform(0.28, 0.32), rng.uniform(-0.03, 0.03),
-                                rng.uniform(-0.04, 0.04)])
-    mid = (goal_a + goal_b) / 2.0
-    passage = np.array([mid[0], mid[1] + rng.uniform(-PASSAGE_OFFSET, PASSAGE_OFFSET),
-                        PLATE_HALF_EXTENTS[2]])
+    """The passage centre m (x ∈ [−0.06, −0.01], y ∈ [−0.10, 0.10]) with u the radial
+    direction from the base through it and w across; B = m + U(0.20, 0.21)·u on the lane
+    (:data:`PASSAGE_LANE` ± 1 cm across), A = m − U(0.20, 0.22)·u offset from the lane by
+    U(−0.15, 0.15) across; heights U(0.12, 0.22), B's ±4 cm from A's. The straight A→B reach
+    thus enters the passage off its lane, close to one plate.
+
+    A and B stand about 0.21 m before and after the plates' centre, so the hand (which
+    reaches 0.12 m ahead of the end effector) is clear of the plates at either goal."""
+    m = np.array([rng.uniform(-0.06, -0.01), rng.uniform(-0.10, 0.10), 0.0])
+    u = passage_axis(m)
+    w = np.array([-u[1], u[0], 0.0])
+    height = rng.uniform(0.12, 0.22)
+    offset = PASSAGE_LANE + rng.uniform(-PASSAGE_OFFSET, PASSAGE_OFFSET)
+    goal_a = m - rng.uniform(0.20, 0.22) * u + offset * w
+    goal_a[2] = height
+    goal_b = m + rng.uniform(0.20, 0.21) * u + (PASSAGE_LANE + rng.uniform(-0.01, 0.01)) * w
+    goal_b[2] = height + rng.uniform(-0.04, 0.04)
+    passage = m.copy()
+    passage[2] = PLATE_HALF_EXTENTS[2]
     return Layout(goal_a=goal_a, goal_b=goal_b, passage=passage)
 
 
@@ -198,8 +239,10 @@ class PandaReachObstacleEnv(gym.Env):
         return self.layout.goal_a if self.stage == 0 else self.layout.goal_b
 
     def _place(self) -> None:
+        yaw = self.layout.yaw
+        orientation = [0.0, 0.0, float(np.sin(yaw / 2)), float(np.cos(yaw / 2))]
         for plate_id, centre in zip(self.plate_ids, self.layout.plate_centres, strict=True):
-            self.client.resetBasePositionAndOrientation(plate_id, centre.tolist(), [0, 0, 0, 1])
+            self.client.resetBasePositionAndOrientation(plate_id, centre.tolist(), orientation)
         self.sim.set_base_pose("goal_a", self.layout.goal_a, np.array([0.0, 0.0, 0.0, 1.0]))
         self.sim.set_base_pose("goal_b", self.layout.goal_b, np.array([0.0, 0.0, 0.0, 1.0]))
 
@@ -285,9 +328,8 @@ class PandaReachObstacleEnv(gym.Env):
         return state_id
 
     def restore_state(self, state_id: int) -> None:
-        self.sim.restore_state(state_id)
+        self.sim.restore_state(state_id)  # bodies' poses too: the plates come back as saved
         self.layout, self.stage = self._saved[state_id]
-        self._place()
 
     def remove_state(self, state_id: int) -> None:
         self._saved.pop(state_id, None)
@@ -358,14 +400,17 @@ class PassageExpert:
 
     def waypoint(self, flat: np.ndarray) -> np.ndarray:
         ee, goal, passage = flat[0:3], flat[6:9], flat[0:3] + flat[12:15]
-        if goal[0] < passage[0] or ee[0] > passage[0] + PLATE_HALF_EXTENTS[0]:
+        u = passage_axis(passage)
+        w = np.array([-u[1], u[0], 0.0])
+        along, lateral = float((ee - passage) @ u), float((ee - passage) @ w)
+        if float((goal - passage) @ u) < 0.0 or along > PLATE_HALF_EXTENTS[0]:
             return goal  # stage A (A lies before the passage), or past the plates
-        line_z = float(np.clip(ee[2], 0.08, 0.30))
-        entrance = np.array([passage[0] - PLATE_HALF_EXTENTS[0] - self.margin / 2, passage[1],
-                             line_z])
-        exit_ = np.array([passage[0] + PLATE_HALF_EXTENTS[0] + 0.02, passage[1], line_z])
-        lateral = abs(ee[1] - passage[1])
-        if ee[0] < entrance[0] - 0.005 or (ee[0] < passage[0] and lateral > 0.01):
+        lane = passage + PASSAGE_LANE * w
+        entrance = lane - (PLATE_HALF_EXTENTS[0] + self.margin / 2) * u
+        exit_ = lane + (PLATE_HALF_EXTENTS[0] + 0.02) * u
+        entrance[2] = exit_[2] = float(np.clip(ee[2], 0.08, 0.30))
+        if along < -(PLATE_HALF_EXTENTS[0] + self.margin / 2) - 0.005 or (
+                along < 0.0 and abs(lateral - PASSAGE_LANE) > 0.01):
             return entrance
         return exit_
 
@@ -392,6 +437,13 @@ class PandaReachObstacleTask(Task):
     max_episode_steps = MAX_EPISODE_STEPS
     observation_dim = 15
     """Size of the flat observation the nominal and the adapter read."""
+    plate_half_extents = PLATE_HALF_EXTENTS
+
+    @staticmethod
+    def layout_of(seed: int) -> Layout:
+        """The goals and passage ``reset(env, seed)`` draws (for figures)."""
+        rng, _ = gym.utils.seeding.np_random(seed)
+        return sample_layout(rng)
 
     @property
     def env_kwargs(self) -> dict[str, Any]:
