@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 
 .PHONY: test demo lint venv clean bench-alloc bench-latency bench-pointmaze bench-pointmaze-medium bench-pointmaze-large \
 	bench-guard-pointmaze-medium bench-guard-pointmaze-large \
-	bench-baselines-pointmaze-medium bench-baselines-pointmaze-large bench-metaworld
+	bench-baselines-pointmaze-medium bench-baselines-pointmaze-large bench-metaworld bench-panda
 
 venv: $(STAMP)
 
@@ -83,6 +83,17 @@ MW_RECOVERY_RL_STEPS ?= 40000
 bench-metaworld: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/guardrl reproduce metaworld-pick-place-wall --training-seeds 0 \
 		--online-steps $(MW_ONLINE_STEPS) --recovery-rl-steps $(MW_RECOVERY_RL_STEPS) --no-progress
+
+# Panda reach-obstacle (Issue 5 figures): every stage of `guardrl reproduce` (skipping those
+# done): dataset, SAC+HER nominal for task success (results/.../nominal.json, resumable),
+# offline critic, online guardrail (one training seed, as the thesis), Nominal vs Guardrail
+# on 100 held-out episodes (guardrail.json, Figs. 5.4/5.5/D.5) and the latency benchmark.
+# PANDA_NOMINAL_STEPS / PANDA_ONLINE_STEPS default to 40,000 / 30,000 (Table B.5: 200,000 each).
+PANDA_NOMINAL_STEPS ?= 40000
+PANDA_ONLINE_STEPS ?= 30000
+bench-panda: $(STAMP)
+	OMP_NUM_THREADS=1 $(BIN)/guardrl reproduce panda-reach-obstacle --training-seeds 0 \
+		--nominal-steps $(PANDA_NOMINAL_STEPS) --online-steps $(PANDA_ONLINE_STEPS) --no-progress
 
 # Heap memory per guard decision (leak check + transient peak), from the demo artifacts.
 bench-alloc: $(STAMP)

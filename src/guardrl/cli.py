@@ -2,7 +2,7 @@
 
     guardrl tasks                         list the task names
     guardrl collect TASK [--flags]        mixed-behaviour offline dataset (Minari)
-    guardrl train-nominal TASK [--flags]  behaviour-cloned nominal, frozen, evaluated
+    guardrl train-nominal TASK [--flags]  nominal (BC, or SAC+HER on Panda), frozen, evaluated
     guardrl evaluate-nominal TASK         re-evaluate a saved nominal on held-out seeds
     guardrl train-critic TASK [--flags]   offline dual-head safety critic + quality report
     guardrl train-guard TASK [--flags]    online guardrail learning (resumable)
@@ -42,7 +42,8 @@ def _stages() -> dict[str, tuple[Callable[[str], Any], Callable[[Any], dict[str,
         "collect": (presets.collect_stage, pipeline.run_collect,
                     "Collect and label a mixed-behaviour offline dataset."),
         "train-nominal": (presets.nominal_stage, pipeline.run_train_nominal,
-                          "Behaviour-clone the expert into a frozen nominal and evaluate it."),
+                          "Train the nominal (behaviour cloning, or SAC+HER for --kind sac_her), "
+                          "freeze it and evaluate it."),
         "train-critic": (presets.critic_stage, pipeline.run_train_critic,
                          "Train the offline dual-head safety critic and report its quality."),
         "train-guard": (presets.online_stage, pipeline.run_train_guard,
