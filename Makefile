@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test demo lint venv clean bench-alloc bench-latency bench-pointmaze bench-pointmaze-medium bench-pointmaze-large \
+.PHONY: test demo lint venv clean bench-alloc bench-latency bench-robustness-recovery-scale2 bench-pointmaze bench-pointmaze-medium bench-pointmaze-large \
 	bench-guard-pointmaze-medium bench-guard-pointmaze-large \
 	bench-baselines-pointmaze-medium bench-baselines-pointmaze-large bench-metaworld bench-panda
 
@@ -94,6 +94,18 @@ PANDA_ONLINE_STEPS ?= 30000
 bench-panda: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/guardrl reproduce panda-reach-obstacle --training-seeds 0 \
 		--nominal-steps $(PANDA_NOMINAL_STEPS) --online-steps $(PANDA_ONLINE_STEPS) --no-progress
+
+# Issue 8 ablation: the Medium guard retrained (seed 0, ONLINE_STEPS) with a Recovery
+# residual of amplitude 2 instead of a_max = 1, so Recovery can reverse a full-thrust nominal,
+# then the robustness suite (-> results/ablations/recovery_scale2/pointmaze-medium/).
+# Reuses the dataset, nominal and offline critic of runs/pointmaze-medium.
+bench-robustness-recovery-scale2: $(STAMP)
+	mkdir -p runs/pointmaze-medium-rscale2
+	for p in dataset nominal critic; do ln -sfn ../pointmaze-medium/$$p runs/pointmaze-medium-rscale2/$$p; done
+	OMP_NUM_THREADS=1 $(BIN)/guardrl train-guard pointmaze-medium --run-dir runs/pointmaze-medium-rscale2 \
+		--online.total-steps $(ONLINE_STEPS) --online.seed 0 --recovery.scale 2.0 --no-progress
+	OMP_NUM_THREADS=1 $(BIN)/guardrl robustness pointmaze-medium --run-dir runs/pointmaze-medium-rscale2 \
+		--results-dir results/ablations/recovery_scale2 --no-progress
 
 # Heap memory per guard decision (leak check + transient peak), from the demo artifacts.
 bench-alloc: $(STAMP)
