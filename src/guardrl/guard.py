@@ -458,6 +458,7 @@ def sample_trust_region(
     high: np.ndarray,
     out: np.ndarray,
     radii: np.ndarray | None = None,
+    work: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Candidates of Eq. 4.18: uniform in the ball ``||ã - a_nom|| <= δ``, clipped to the box.
 
@@ -465,21 +466,26 @@ def sample_trust_region(
     Gaussian and the radius ``δ · U^(1/A)``, which is uniform in volume. Each row draws
     its K directions and then its K radii from ``rng``, so splitting rows over calls draws
     the same numbers. Clipping keeps a candidate in the ball (see
-    :func:`project_to_trust_region`). ``radii`` is an optional (R, K) float32 work buffer.
+    :func:`project_to_trust_region`). ``radii`` (R, K) and ``work`` ((R, K, A), (R, K)) are
+    optional float32 work buffers (with both, nothing is allocated).
     """
     r, k, a = out.shape
     rad = np.empty((r, k), dtype=out.dtype) if radii is None else radii
     for i in range(r):
         rng.standard_normal(dtype=out.dtype.type, out=out[i])
         rng.random(dtype=out.dtype.type, out=rad[i])
-    norm = np.sqrt(np.sum(np.square(out), axis=-1))
+    sq, norm = (np.empty_like(out), np.empty_like(rad)) if work is None else work
+    np.multiply(out, out, out=sq)
+    np.add.reduce(sq, axis=-1, out=norm)
+    np.sqrt(norm, out=norm)
     np.maximum(norm, 1e-12, out=norm)
     np.power(rad, 1.0 / a, out=rad)
     rad *= radius
     rad /= norm
     out *= rad[:, :, None]
     out += centers[:, None, :]
-    np.clip(out, low, high, out=out)
+    np.maximum(out, low, out=out)
+    np.minimum(out, high, out=out)
     return out
 
 
@@ -600,9 +606,18 @@ class NumpyTwinCritic:
         self._w = [np.empty((2, o, i), dtype=_F32) for o, i in shapes]
         self._wt = [np.empty((2, i, o), dtype=_F32) for o, i in shapes]
         self._b = [np.empty((2, 1, o), dtype=_F32) for o, _ in shapes]
-        self._w0a = np.empty((2, shapes[0][0], self.action_dim), dtype=_F32)
+        # The hot path runs on bias-augmented copies: the input row carries a constant 1
+        # and every hidden layer an extra unit that outputs exactly 1 (weight 1 from the
+        # incoming constant, 0 from everything else), so each matmul also adds the bias.
+        # (Adding a broadcast bias makes numpy run a buffered, allocating loop.)
+        last = len(shapes) - 1
+        self._wta = [np.zeros((2, i + 1, o + (l < last)), dtype=_F32)
+                     for l, (o, i) in enumerate(shapes)]
+        self._wa = [np.zeros((2, o + (l < last), i + 1), dtype=_F32)
+                    for l, (o, i) in enumerate(shapes)]
+        self._w0a = np.empty((2, shapes[0][0] + (last > 0), self.action_dim), dtype=_F32)
         self._load(weights, biases)
-        self._widths = [o for o, _ in shapes]
+        self._widths = [o + (l < last) for l, (o, _) in enumerate(shapes)]
         self._capacity = 0
         self._alloc(max(1, int(capacity)))
 
@@ -658,10 +673,19 @@ class NumpyTwinCritic:
             np.copyto(self._w[l], w, casting="unsafe")
             np.copyto(self._wt[l], np.swapaxes(np.asarray(w), 1, 2), casting="unsafe")
             np.copyto(self._b[l][:, 0, :], b, casting="unsafe")
-        np.copyto(self._w0a, self._w[0][:, :, self.feature_dim :])
+            o, i = self._w[l].shape[1:]
+            aug = self._wta[l]
+            aug[:, :i, :o] = self._wt[l]
+            aug[:, i, :o] = self._b[l][:, 0, :]
+            if aug.shape[2] > o:  # the constant unit of a hidden layer
+                aug[:, :i, o] = 0.0
+                aug[:, i, o] = 1.0
+            np.copyto(self._wa[l], np.swapaxes(aug, 1, 2))
+        f = self.feature_dim
+        np.copyto(self._w0a, self._wa[0][:, :, f : f + self.action_dim])
 
     def _alloc(self, capacity: int) -> None:
-        d = self.feature_dim + self.action_dim
+        d = self.feature_dim + self.action_dim + 1  # [phi, a, 1]
         a = self.action_dim
         self._capacity = capacity
         c = capacity
@@ -670,9 +694,10 @@ class NumpyTwinCritic:
             return np.empty((*shape,), dtype=dtype)
 
         self._bx = buf(c * d)
+        self._bx.reshape(c, d)[:, d - 1] = 1.0  # the constant input of every row (any n)
         self._bacts = [buf(2 * c * w) for w in self._widths]
         self._bgrads = [buf(2 * c * w) for w in self._widths[:-1]]
-        self._bmasks = [buf(2 * c * w, dtype=bool) for w in self._widths[:-1]]
+        self._bmasks = [buf(2 * c * w) for w in self._widths[:-1]]
         self._bflat = {name: buf(size * c) for name, size in (
             ("seed", 4), ("ga", 2 * a), ("gsum", a), ("coef", 2), ("lmax", 1), ("rmin", 1),
             ("p", 2), ("hard", 1), ("soft", 1), ("dis", 1), ("center", a), ("diff", a),
@@ -686,7 +711,7 @@ class NumpyTwinCritic:
             return v
         if n > self._capacity:
             self._alloc(max(n, 2 * self._capacity))
-        d = self.feature_dim + self.action_dim
+        d = self.feature_dim + self.action_dim + 1
         a = self.action_dim
         ws = self._widths
         f = self._bflat
@@ -728,7 +753,7 @@ class NumpyTwinCritic:
         n = r * m
         x = self._view(n).x.reshape(r, m, -1)
         x[:, :, : self.feature_dim] = phi[:, None, :]
-        x[:, :, self.feature_dim :] = actions
+        x[:, :, self.feature_dim : self.feature_dim + self.action_dim] = actions
         return n
 
     def _forward(
@@ -744,8 +769,7 @@ class NumpyTwinCritic:
         h = v.x
         last = len(v.acts) - 1
         for l, z in enumerate(v.acts):
-            np.matmul(h, self._wt[l], out=z)
-            np.add(z, self._b[l], out=z)
+            np.matmul(h, self._wta[l], out=z)  # includes the bias (augmented layout)
             if l < last:
                 np.maximum(z, 0.0, out=z)
             h = z
@@ -782,9 +806,9 @@ class NumpyTwinCritic:
         g = seed
         for l in range(len(v.acts) - 1, 0, -1):
             gh = v.grads[l - 1]
-            np.matmul(g, self._w[l], out=gh)
+            np.matmul(g, self._wa[l], out=gh)
             mask = v.masks[l - 1]
-            np.greater(v.acts[l - 1], 0.0, out=mask)
+            np.sign(v.acts[l - 1], out=mask)  # ReLU' as 0/1 floats (activations are >= 0)
             np.multiply(gh, mask, out=gh)
             g = gh
         np.matmul(g, self._w0a, out=v.ga)
@@ -815,7 +839,7 @@ class NumpyTwinCritic:
         v = self._view(n)
         x3 = v.x.reshape(r, m, -1)
         x3[:, :, : self.feature_dim] = phi[:, None, :]
-        xa = v.x[:, self.feature_dim :]
+        xa = v.x[:, self.feature_dim : self.feature_dim + a]
         pts = points.reshape(n, a)
         center, diff, sq, norm, dh = v.center, v.diff, v.sq, v.norm, v.dh
         np.copyto(center.reshape(r, m, a), nominal[:, None, :])
@@ -1667,7 +1691,8 @@ class Guardrail:
         hb = self._recf[rows, _HB]
         sb = self._recf[rows, _SB]
         cand = sample_trust_region(
-            self.rng, nom, radius, low, high, out=self._cand[:r], radii=self._rad[:r]
+            self.rng, nom, radius, low, high, out=self._cand[:r], radii=self._rad[:r],
+            work=(self._cdiff[:r], self._score[:r]),
         )
         if warm.size and lock is not None and lock.offset is not None and warm[rows].any():
             w = np.flatnonzero(warm[rows])
