@@ -58,6 +58,7 @@ import numpy as np
 from scipy.special import expit
 from torch import nn
 
+from guardrl._kernels import forward_rows, soft_correct_rows
 from guardrl.errors import ConfigError, InvalidInputError
 from guardrl.io import check_finite
 
@@ -538,6 +539,8 @@ def _sigmoid_into(x: np.ndarray, out: np.ndarray) -> np.ndarray:
 class _TwinViews(NamedTuple):
     x: np.ndarray
     acts: list[np.ndarray]
+    acts_t: tuple[np.ndarray, ...]
+    grads_t: tuple[np.ndarray, ...]
     grads: list[np.ndarray]
     masks: list[np.ndarray]
     seed: np.ndarray
@@ -545,19 +548,12 @@ class _TwinViews(NamedTuple):
     gsum: np.ndarray
     coef: np.ndarray
     sel: np.ndarray
-    lmax: np.ndarray
     rmin: np.ndarray
-    p: np.ndarray
     hard: np.ndarray
     soft: np.ndarray
     dis: np.ndarray
-    # refinement work space (Eq. 4.19)
     center: np.ndarray
-    diff: np.ndarray
-    sq: np.ndarray
-    hinge: np.ndarray
-    dh: np.ndarray
-    norm: np.ndarray
+    """(n, A) work rows: the refined points of a compiled soft correction."""
 
 
 class NumpyTwinCritic:
@@ -618,6 +614,8 @@ class NumpyTwinCritic:
         self._w0a = np.empty((2, shapes[0][0] + (last > 0), self.action_dim), dtype=_F32)
         self._load(weights, biases)
         self._widths = [o + (l < last) for l, (o, _) in enumerate(shapes)]
+        self._soft_rows = np.empty((0, self.action_dim), dtype=_F32)
+        self._soft_vals = np.empty((3, 0), dtype=np.float64)
         self._capacity = 0
         self._alloc(max(1, int(capacity)))
 
@@ -683,6 +681,8 @@ class NumpyTwinCritic:
             np.copyto(self._wa[l], np.swapaxes(aug, 1, 2))
         f = self.feature_dim
         np.copyto(self._w0a, self._wa[0][:, :, f : f + self.action_dim])
+        self._wta_t = tuple(self._wta)
+        self._wa_t = tuple(self._wa)
 
     def _alloc(self, capacity: int) -> None:
         d = self.feature_dim + self.action_dim + 1  # [phi, a, 1]
@@ -699,9 +699,8 @@ class NumpyTwinCritic:
         self._bgrads = [buf(2 * c * w) for w in self._widths[:-1]]
         self._bmasks = [buf(2 * c * w) for w in self._widths[:-1]]
         self._bflat = {name: buf(size * c) for name, size in (
-            ("seed", 4), ("ga", 2 * a), ("gsum", a), ("coef", 2), ("lmax", 1), ("rmin", 1),
-            ("p", 2), ("hard", 1), ("soft", 1), ("dis", 1), ("center", a), ("diff", a),
-            ("sq", a), ("hinge", 1), ("dh", 1), ("norm", 1))}
+            ("seed", 4), ("ga", 2 * a), ("gsum", a), ("coef", 2), ("rmin", 1),
+            ("hard", 1), ("soft", 1), ("dis", 1), ("center", a))}
         self._bsel = buf(2 * c, dtype=bool)
         self._views: dict[int, _TwinViews] = {}
 
@@ -719,28 +718,25 @@ class NumpyTwinCritic:
         def part(name: str, *shape: int) -> np.ndarray:
             return f[name][: int(np.prod(shape))].reshape(shape)
 
+        acts = [b[: 2 * n * w].reshape(2, n, w) for b, w in zip(self._bacts, ws, strict=True)]
+        grads = [b[: 2 * n * w].reshape(2, n, w) for b, w in zip(self._bgrads, ws, strict=False)]
         v = _TwinViews(
             x=self._bx[: n * d].reshape(n, d),
-            acts=[b[: 2 * n * w].reshape(2, n, w) for b, w in zip(self._bacts, ws, strict=True)],
-            grads=[b[: 2 * n * w].reshape(2, n, w) for b, w in zip(self._bgrads, ws, strict=False)],
+            acts=acts,
+            acts_t=tuple(acts),
+            grads_t=tuple(grads),
+            grads=grads,
             masks=[b[: 2 * n * w].reshape(2, n, w) for b, w in zip(self._bmasks, ws, strict=False)],
             seed=part("seed", 2, n, 2),
             ga=part("ga", 2, n, a),
             gsum=part("gsum", n, a),
             coef=part("coef", n, 2),
             sel=self._bsel[: 2 * n].reshape(n, 2),
-            lmax=part("lmax", n),
             rmin=part("rmin", n),
-            p=part("p", 2, n),
             hard=part("hard", n),
             soft=part("soft", n),
             dis=part("dis", n),
             center=part("center", n, a),
-            diff=part("diff", n, a),
-            sq=part("sq", n, a),
-            hinge=part("hinge", n),
-            dh=part("dh", n),
-            norm=part("norm", n),
         )
         if len(self._views) < 512:
             self._views[n] = v
@@ -762,25 +758,12 @@ class NumpyTwinCritic:
         """Forward pass over the first ``n`` loaded rows; returns buffer views.
 
         ``Q̂_H = sigmoid(max_i q_Hi)`` (Eq. 4.6), ``Q̂_S = min_i softplus(raw_i) =
-        softplus(min_i raw_i)`` (Eq. 4.7, softplus is monotone) and, when ``disagreement``,
-        ``û_H = |sigmoid(q_H1) - sigmoid(q_H2)|`` (else the ``dis`` view is stale).
+        softplus(min_i raw_i)`` (Eq. 4.7, softplus is monotone) and ``û_H =
+        |sigmoid(q_H1) - sigmoid(q_H2)|`` (compiled: :func:`guardrl._kernels.forward_rows`;
+        ``disagreement`` is accepted for symmetry and always computed).
         """
         v = self._view(n)
-        h = v.x
-        last = len(v.acts) - 1
-        for l, z in enumerate(v.acts):
-            np.matmul(h, self._wta[l], out=z)  # includes the bias (augmented layout)
-            if l < last:
-                np.maximum(z, 0.0, out=z)
-            h = z
-        np.maximum(h[0, :, 0], h[1, :, 0], out=v.lmax)
-        expit(v.lmax, out=v.hard)
-        np.minimum(h[0, :, 1], h[1, :, 1], out=v.rmin)
-        np.logaddexp(0.0, v.rmin, out=v.soft)
-        if disagreement:
-            expit(h[:, :, 0], out=v.p)
-            np.subtract(v.p[0], v.p[1], out=v.dis)
-            np.abs(v.dis, out=v.dis)
+        forward_rows(v.x, n, self._wta_t, v.acts_t, v.hard, v.soft, v.dis, v.rmin)
         return v.hard, v.soft, v.dis
 
     def _backward(self, n: int, d_hard: np.ndarray | float, d_soft: float) -> np.ndarray:
@@ -814,69 +797,49 @@ class NumpyTwinCritic:
         np.matmul(g, self._w0a, out=v.ga)
         return np.add(v.ga[0], v.ga[1], out=v.gsum)
 
-    def _refine(
+    def _soft_correction(
         self,
         phi: np.ndarray,
-        points: np.ndarray,
         nominal: np.ndarray,
-        hinge: np.ndarray,
+        hard_nominal: np.ndarray,
+        candidates: np.ndarray,
         config: GuardConfig,
         low: np.ndarray,
         high: np.ndarray,
-    ) -> np.ndarray:
-        """Projected normalised gradient descent (Eq. 4.19) on Eq. 4.20, in place.
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The numerics of one chunk of soft corrections (Eqs. 4.18-4.20), compiled.
 
-        ``phi`` (R, F), ``points`` (R, M, A) contiguous float32 (updated and returned),
-        ``nominal`` (R, A), ``hinge`` (R,) = ``κ Q̂_H(a_nom)``. Each of the
-        ``config.projection_steps`` steps is ``a <- Π[a - η ∇L/(||∇L|| + 1e-8)]`` with
-        ``∇L = 2 λ_H max(0, Q̂_H(a) - h) ∇Q̂_H + λ_S ∇Q̂_S + 2 λ_a (a - a_nom)`` (the
-        gradients through the max/min member, Eqs. 4.6-4.7); Π is
-        :func:`project_to_trust_region`. All R·M points advance together (one batched
-        forward and backward per step) in preallocated buffers.
+        ``phi`` (R, F), ``nominal`` (R, A), ``hard_nominal`` (R,) = Q̂_H(a_nom) and
+        ``candidates`` (R, K, A) from :func:`sample_trust_region`. Returns views of
+        ``(a_soft (R, A), Q̂_H (R,), Q̂_S (R,), ||a_soft - a_nom||² (R,))``: the refined
+        candidate with the lowest Q̂_H (ties: the Eq. 4.18 score) after
+        ``config.projection_steps`` steps of Eq. 4.19 on Eq. 4.20 for the
+        ``config.refine`` best-scoring candidates (those below Q̂_H(a_nom) first). See
+        :func:`guardrl._kernels.soft_correct_rows`.
         """
-        r, m, a = points.shape
-        n = r * m
-        v = self._view(n)
-        x3 = v.x.reshape(r, m, -1)
-        x3[:, :, : self.feature_dim] = phi[:, None, :]
-        xa = v.x[:, self.feature_dim : self.feature_dim + a]
-        pts = points.reshape(n, a)
-        center, diff, sq, norm, dh = v.center, v.diff, v.sq, v.norm, v.dh
-        np.copyto(center.reshape(r, m, a), nominal[:, None, :])
-        np.copyto(v.hinge.reshape(r, m), hinge[:, None])
-        two_h = 2.0 * config.hard_loss_weight
-        two_a = 2.0 * config.action_weight
-        radius, eta = config.trust_radius, config.step_size
-        for _ in range(config.projection_steps):
-            np.copyto(xa, pts)
-            self._forward(n, disagreement=False)
-            np.subtract(v.hard, v.hinge, out=dh)
-            np.maximum(dh, 0.0, out=dh)
-            dh *= two_h
-            grad = self._backward(n, dh, config.soft_loss_weight)
-            np.subtract(pts, center, out=diff)
-            diff *= two_a
-            grad += diff
-            np.multiply(grad, grad, out=sq)
-            np.add.reduce(sq, axis=1, out=norm)
-            np.sqrt(norm, out=norm)
-            norm += 1e-8
-            np.divide(eta, norm, out=norm)
-            grad *= norm[:, None]
-            pts -= grad
-            # Π: radially onto the ball around a_nom, then the box
-            np.subtract(pts, center, out=diff)
-            np.multiply(diff, diff, out=sq)
-            np.add.reduce(sq, axis=1, out=norm)
-            np.sqrt(norm, out=norm)
-            np.maximum(norm, 1e-30, out=norm)
-            np.divide(radius, norm, out=norm)
-            np.minimum(norm, 1.0, out=norm)
-            diff *= norm[:, None]
-            np.add(center, diff, out=pts)
-            np.maximum(pts, low, out=pts)
-            np.minimum(pts, high, out=pts)
-        return points
+        r, k, _ = candidates.shape
+        m = min(config.refine, k)
+        v = self._view(k)
+        out = self._soft_out(r)
+        soft_correct_rows(
+            np.ascontiguousarray(phi, dtype=_F32), np.ascontiguousarray(nominal, dtype=_F32),
+            np.ascontiguousarray(hard_nominal, dtype=np.float64), candidates,
+            self._wta_t, self._wa_t, self._w0a, v.x, v.acts_t, v.grads_t, v.seed,
+            v.ga, v.center[:m], out[0], out[1], out[2], out[3],
+            float(config.score_soft_weight), float(config.score_distance_weight), m,
+            int(config.projection_steps), float(config.hinge_ratio),
+            2.0 * config.hard_loss_weight, float(config.soft_loss_weight),
+            2.0 * config.action_weight, float(config.step_size), float(config.trust_radius),
+            np.ascontiguousarray(low, dtype=_F32), np.ascontiguousarray(high, dtype=_F32),
+        )
+        return out
+
+    def _soft_out(self, r: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        if r > self._soft_rows.shape[0]:
+            self._soft_rows = np.empty((r, self.action_dim), dtype=_F32)
+            self._soft_vals = np.empty((3, r), dtype=np.float64)
+        return (self._soft_rows[:r], self._soft_vals[0, :r], self._soft_vals[1, :r],
+                self._soft_vals[2, :r])
 
     def _evaluate_grouped(
         self, phi: np.ndarray, actions: np.ndarray, disagreement: bool = True
@@ -1284,8 +1247,6 @@ class Guardrail:
         self._cand = np.empty((_SOFT_CHUNK, k, a), dtype=_F32)
         self._cdiff = np.empty((_SOFT_CHUNK, k, a), dtype=_F32)
         self._score = np.empty((_SOFT_CHUNK, k), dtype=_F32)
-        self._dist2 = np.empty((_SOFT_CHUNK, k), dtype=_F32)
-        self._pts = np.empty((_SOFT_CHUNK, min(cfg.refine, k), a), dtype=_F32)
         self._rad = np.empty((_SOFT_CHUNK, k), dtype=_F32)
         self._last_n = 0
 
@@ -1585,7 +1546,7 @@ class Guardrail:
         act, tiers = self._act[:n], self._tier[:n]
         recf, trig, lsteps = self._recf[:n], self._trig[:n], self._lsteps[:n]
         np.copyto(act, nom)
-        tiers.fill(Tier.NOMINAL)
+        tiers.fill(_NOMINAL)
         recf.fill(np.nan)
         trig.fill(False)
         self._acc[:n] = False
@@ -1609,13 +1570,13 @@ class Guardrail:
                     lock.steps[i] = 0
                 else:
                     lock.steps[i] += 1
-                    tiers[i] = Tier.RECOVERY
+                    tiers[i] = _RECOVERY
                     lsteps[i] = lock.steps[i]
                     recovery_rows.append(i)
                     continue
             # 1. Directional gate (Eq. 4.12): a_nom, no critic evaluation.
             if app[i] <= cfg.approach_threshold:
-                tiers[i] = Tier.GATED
+                tiers[i] = _GATED
             else:
                 rows.append(i)
         soft_rows: list[int] = []
@@ -1650,7 +1611,7 @@ class Guardrail:
                 c3 = ub >= cfg.uncertainty_threshold
                 trig[i] = (c1, c2, c3)
                 if j in ref and ref[j] >= cfg.recovery_threshold:
-                    tiers[i] = Tier.RECOVERY
+                    tiers[i] = _RECOVERY
                     lsteps[i] = 1
                     if lock is not None:
                         lock.active[i] = True
@@ -1699,46 +1660,19 @@ class Guardrail:
             seeded = nom[w] + lock.offset[rows[w]]
             np.clip(seeded, low, high, out=seeded)
             cand[w, k - 1] = seeded
-        hard_c, soft_c, _ = self.critic._evaluate_grouped(phi, cand, disagreement=False)
-        diff = self._cdiff[:r]
-        np.subtract(cand, nom[:, None, :], out=diff)
-        np.multiply(diff, diff, out=diff)
-        dist2 = np.add.reduce(diff, axis=2, out=self._dist2[:r])
-        dist2 *= cfg.score_distance_weight
-        score = np.multiply(soft_c.reshape(r, k), cfg.score_soft_weight, out=self._score[:r])
-        score += hard_c.reshape(r, k)
-        score += dist2  # Eq. 4.18: Q̂_H + w_S Q̂_S + w_d ||ã - a_nom||²
-        dropped = hard_c.reshape(r, k) >= hb[:, None].astype(_F32)
-        # Kept candidates (Q̂_H below a_nom's) first, each group by ascending score (stable);
-        # when none is kept the best-scoring candidates are refined anyway (acceptance decides).
-        order = np.lexsort((score, dropped), axis=1)
-        m = min(cfg.refine, k)
-        pts = self._pts[:r]
-        np.copyto(pts, cand[np.arange(r)[:, None], order[:, :m]])
-        # Refinement: projected normalised gradient descent (Eq. 4.19) on Eq. 4.20.
-        hinge = (cfg.hinge_ratio * hb).astype(_F32)
-        self.critic._refine(phi, pts, nom, hinge, cfg, low, high)
-        hard_f, soft_f, _ = self.critic._evaluate_grouped(phi, pts, disagreement=False)
-        hard_f = hard_f.reshape(r, m).astype(np.float64)
-        soft_f = soft_f.reshape(r, m).astype(np.float64)
-        center = nom[:, None, :]
-        dist2_f = np.asarray(np.sum(np.square(pts - center), axis=-1, dtype=np.float64))
-        score_f = hard_f + cfg.score_soft_weight * soft_f + cfg.score_distance_weight * dist2_f
-        # a_soft: lowest Q̂_H, ties broken by the Eq. 4.18 score.
-        best = np.asarray(np.lexsort((score_f, hard_f), axis=-1))[:, 0]
-        idx = np.arange(r)
-        a_soft = pts[idx, best]
-        h_soft, s_soft, d_soft = hard_f[idx, best], soft_f[idx, best], dist2_f[idx, best]
+        a_soft, h_soft, s_soft, d_soft = self.critic._soft_correction(
+            phi, nom, hb, cand, cfg, low, high)
         # The trust region and the box hold by construction (see project_to_trust_region).
-        if np.any(d_soft > (radius * (1 + 1e-5)) ** 2 + 1e-10) or np.any(
-            (a_soft < low) | (a_soft > high)
-        ):
+        if (d_soft > (radius * (1 + 1e-5)) ** 2 + 1e-10).any() or (a_soft < low).any() or (
+            a_soft > high
+        ).any():
             raise RuntimeError("guard: soft correction left the trust region or the box")
         accepted, _, _ = accept_correction(hb, sb, h_soft, s_soft, d_soft, cfg)
+        accepted = np.asarray(accepted)
         self._recf[rows, _HA] = h_soft
         self._recf[rows, _SA] = s_soft
         self._acc[rows] = accepted
-        self._tier[rows] = np.where(accepted, Tier.SOFT, Tier.SOFT_REJECTED)
+        self._tier[rows] = np.where(accepted, _SOFT, _SOFT_REJECTED)
         self._act[rows[accepted]] = a_soft[accepted]
         if cfg.warm_start and lock is not None and lock.offset is not None:
             done = rows[accepted]
@@ -1748,6 +1682,9 @@ class Guardrail:
 
 _EMPTY = np.zeros(0, dtype=np.int64)
 _NO_WARM = np.zeros(0, dtype=bool)
+_NOMINAL, _GATED, _SOFT, _SOFT_REJECTED, _RECOVERY = (
+    int(t) for t in (Tier.NOMINAL, Tier.GATED, Tier.SOFT, Tier.SOFT_REJECTED, Tier.RECOVERY))
+"""Tier codes as plain ints for the hot path (an IntEnum member lookup costs a call)."""
 
 
 # --------------------------------------------------------------------------------------
