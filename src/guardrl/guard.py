@@ -22,7 +22,11 @@ features ``phi``, nominal action ``a_nom``, obstacle clearance ``d_obs`` and app
 
 The decision runs on float32 numpy copies of the critic and Recovery weights
 (:class:`NumpyTwinCritic`, :class:`NumpyRecovery`); torch is only used to *read* weights when
-a guard is built or refreshed, never inside :meth:`Guardrail.decide`. One cascade
+a guard is built or refreshed, never inside :meth:`Guardrail.decide`. The twin forward pass
+and the soft-correction numerics (scoring, refinement, final pick) are compiled with numba
+(:mod:`guardrl._kernels`), with BLAS for the matrix products; everything works in
+preallocated buffers. :mod:`guardrl.guard_reference` is the same cascade written literally
+in torch with autograd, against which the tests check this one. One cascade
 (:meth:`Guardrail.decide_batch`) serves single environments, vectorised environments with
 a :class:`RecoveryLock`, and the policy-consistent Bellman targets of online learning.
 
