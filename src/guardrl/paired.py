@@ -77,6 +77,9 @@ class PairedStage:
     """Rows (method names of :func:`guardrl.pipeline.method_policy`)."""
     bootstrap: int = 10_000
     """Bootstrap resamples of the 95% CIs."""
+    deploy: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
+    """Deployment overrides of the trained guard's configs, ``{"guard": {...}, "recovery":
+    {...}}`` (see :func:`guardrl.pipeline.load_guard`); empty: deployed as trained."""
     results_dir: Path | None = Path("results")
     """Where ``<task>/<protocol>.json`` + ``.md`` + figures go (None: the run folder)."""
     figures: bool = True
@@ -200,8 +203,8 @@ def run_paired(stage: PairedStage) -> dict[str, Any]:
     per_method: dict[str, list[EpisodeMetrics]] = {m: [] for m in stage.methods}
     method_seconds = dict.fromkeys(stage.methods, 0.0)
     try:
-        policies = {m: method_policy(task, env, m, run_dir, stage.training_seed, make_nominal)
-                    for m in stage.methods}
+        policies = {m: method_policy(task, env, m, run_dir, stage.training_seed, make_nominal,
+                                     stage.deploy or None) for m in stage.methods}
         bar = tqdm(range(count), desc=f"{stage.protocol} {task.name}",
                    disable=not stage.progress)
         for index in bar:
@@ -240,7 +243,8 @@ def run_paired(stage: PairedStage) -> dict[str, Any]:
               "episode_seeds": [EVAL_SEED_BASE, EVAL_SEED_BASE + count - 1],
               "pool": "seed-0 evaluation pool (first 50 = MT1 seed-0 tasks)"
               if stage.protocol == "paired" else "Meta-World/MT1 seed-0 tasks",
-              "bootstrap_resamples": stage.bootstrap, "methods": methods,
+              "bootstrap_resamples": stage.bootstrap, "deploy": stage.deploy,
+              "methods": methods,
               "rescue_instance": rescue, "figures": figures,
               "per_episode": {m: [dataclasses.asdict(e) for e in rows]
                               for m, rows in per_method.items()}}

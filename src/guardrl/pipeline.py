@@ -563,8 +563,13 @@ def save_guard_artifacts(out: Path, critic: SafetyCritic, recovery: Any,
 
 
 def load_guard(task_name: str, out: Path, reference_critic: Path, variant: str,
-               low: np.ndarray, high: np.ndarray) -> Any:
-    """Rebuild a trained guard (one of :data:`VARIANTS`) from ``online/seed<k>/``."""
+               low: np.ndarray, high: np.ndarray,
+               deploy: dict[str, dict[str, Any]] | None = None) -> Any:
+    """Rebuild a trained guard (one of :data:`VARIANTS`) from ``online/seed<k>/``.
+
+    ``deploy`` overrides fields of the trained configs at deployment, as
+    ``{"guard": {GuardConfig field: value}, "recovery": {RecoveryConfig field: value}}``
+    (thresholds, the Recovery residual scale); None deploys the guard as trained."""
     import json
 
     from guardrl.critic import load_critic
@@ -576,8 +581,13 @@ def load_guard(task_name: str, out: Path, reference_critic: Path, variant: str,
         raise ArtifactError(f"no trained guard in {out}; run `guardrl train-guard "
                             f"{task_name}` first")
     configs = json.loads((out / "guard.json").read_text())
-    guard_config = GuardConfig(**{**configs["guard"], **VARIANTS[variant]})
-    recovery_config = RecoveryConfig(**configs["recovery"])
+    deploy = deploy or {}
+    unknown = set(deploy) - {"guard", "recovery"}
+    if unknown:
+        raise ConfigError(f"deploy overrides take 'guard' and 'recovery', got {sorted(unknown)}")
+    guard_config = GuardConfig(**{**configs["guard"], **deploy.get("guard", {}),
+                                  **VARIANTS[variant]})
+    recovery_config = RecoveryConfig(**{**configs["recovery"], **deploy.get("recovery", {})})
     critic, _ = load_critic(out / "critic.pt")
     reference, _ = load_critic(reference_critic)
     payload = torch.load(out / "recovery.pt", map_location="cpu", weights_only=True)
@@ -588,10 +598,11 @@ def load_guard(task_name: str, out: Path, reference_critic: Path, variant: str,
 
 
 def method_policy(task: Any, env: Any, method: str, run_dir: Path, training_seed: int,
-                  make_nominal: Any) -> Any:
+                  make_nominal: Any, deploy: dict[str, dict[str, Any]] | None = None) -> Any:
     """The policy of one results row for ``env``: ``nominal``, ``dwa``, a guard variant of
     :data:`VARIANTS` or ``recovery_rl[_eps<x>]``, from the trained artifacts in ``run_dir``;
-    ``make_nominal`` is the frozen nominal's factory (:func:`load_run_nominal`)."""
+    ``make_nominal`` is the frozen nominal's factory (:func:`load_run_nominal`); ``deploy``
+    overrides the trained guard's configs (:func:`load_guard`)."""
     from guardrl.evaluate import GuardedPolicy
 
     run_dir = Path(run_dir)
@@ -616,7 +627,7 @@ def method_policy(task: Any, env: Any, method: str, run_dir: Path, training_seed
     if method not in VARIANTS:
         raise ConfigError(f"unknown method {method!r}")
     guard = load_guard(task.name, online_dir(run_dir, training_seed),
-                       run_dir / "critic" / "critic.pt", method, low, high)
+                       run_dir / "critic" / "critic.pt", method, low, high, deploy)
     return GuardedPolicy(task, env, nominal, guard)
 
 
