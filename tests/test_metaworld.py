@@ -265,3 +265,21 @@ def test_contingency_bootstrap_and_agreement_by_hand() -> None:
     other = {"task_success": 0.92, "hard_frame_ratio": 0.27, "cf_success": 0.2}
     agreement = protocol_agreement({"methods": {"nominal": other}}, {"methods": {"nominal": row}})
     assert agreement["max_abs_difference_success_hard"] == pytest.approx(0.03)
+
+
+def test_deploy_overrides_change_only_the_named_fields(tiny_mw_run) -> None:  # type: ignore[no-untyped-def]
+    from guardrl.errors import ConfigError
+    from guardrl.pipeline import load_guard, online_dir
+
+    low, high = -np.ones(4, dtype=np.float32), np.ones(4, dtype=np.float32)
+    args = (TASK, online_dir(tiny_mw_run, 0), tiny_mw_run / "critic" / "critic.pt", "guardrail",
+            low, high)
+    trained = load_guard(*args)
+    deployed = load_guard(*args, {"guard": {"hard_high": 0.42, "hard_low": 0.1},
+                                  "recovery": {"scale": 2.0}})
+    assert trained.config.hard_high == 0.92 and deployed.config.hard_high == 0.42
+    assert deployed.config.recovery_threshold == trained.config.recovery_threshold
+    only_hard = load_guard(*args[:3], "recovery_only", low, high, {"guard": {"hard_high": 0.9}})
+    assert only_hard.config.soft_correction is False  # the variant switch still applies
+    with pytest.raises(ConfigError, match="deploy overrides"):
+        load_guard(*args, {"critic": {}})
