@@ -928,8 +928,10 @@ def run_reproduce(stage: ReproduceStage, say: Any = None) -> dict[str, Any]:
     timed("bench-latency", run_bench_latency, dataclasses.replace(
         presets.latency_stage(task), run_dir=run_dir, training_seed=stage.training_seeds[0],
         results_dir=stage.results_dir))
-    summary = {"task": task, "stage_seconds": timings,
-               "wall_clock_seconds": round(clock.seconds, 1), **evaluation}
+    # the whole reproduction's wall time, not the evaluate stage's (which evaluation carries)
+    summary = {"task": task, "stage_seconds": timings, **evaluation,
+               "evaluate_wall_clock_seconds": evaluation.get("wall_clock_seconds"),
+               "wall_clock_seconds": round(clock.seconds, 1)}
     atomic_write_json(Path(stage.results_dir) / task / "reproduce.json",
                       {**_result_header(clock.seconds), **summary})
     return summary
