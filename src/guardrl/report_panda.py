@@ -133,11 +133,13 @@ def distance_time_series(data: dict[str, Any], path: Path) -> Path:
     return path
 
 
-def _draw_box(ax: Any, centre: np.ndarray, half: np.ndarray) -> None:
+def _draw_box(ax: Any, centre: np.ndarray, half: np.ndarray, yaw: float = 0.0) -> None:
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
     signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
-    corners = centre + signs * half
+    c, s = np.cos(yaw), np.sin(yaw)
+    rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    corners = centre + (signs * half) @ rotation.T
     faces = [[0, 1, 3, 2], [4, 5, 7, 6], [0, 1, 5, 4], [2, 3, 7, 6], [0, 2, 6, 4],
              [1, 3, 7, 5]]
     ax.add_collection3d(Poly3DCollection([corners[f] for f in faces], alpha=0.25,
@@ -152,8 +154,11 @@ def trajectories_3d(data: dict[str, Any], path: Path) -> Path:
     fig = plt.figure(figsize=(5 * max(len(episodes), 1), 4.8))
     for k, episode in enumerate(episodes):
         ax = fig.add_subplot(1, max(len(episodes), 1), k + 1, projection="3d")
-        for plate in episode["plates"]:
-            _draw_box(ax, np.asarray(plate), half)
+        plates = np.asarray(episode["plates"])
+        across = plates[1] - plates[0]  # w, so the plates' depth runs along w turned by −90°
+        yaw = float(np.arctan2(across[1], across[0]) - np.pi / 2)
+        for plate in plates:
+            _draw_box(ax, plate, half, yaw)
         for method, colour in (("nominal", "tab:red"), ("guardrail", "tab:blue")):
             trace = episode[method]
             xyz = np.array([s["position"] for s in trace])
