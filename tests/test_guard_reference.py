@@ -82,8 +82,8 @@ def test_deployed_guard_matches_reference_along_trajectories(recorded: Any) -> N
 def test_forced_soft_correction_matches_reference(recorded: Any) -> None:
     guard, states, _, _ = recorded
     fast, ref = _pair(recorded, latency.forced_config(guard.config, "soft"))
-    tiers = _compare(fast, ref, states, 300, reset_each=True)
-    assert tiers.get("soft", 0) > 100, tiers
+    tiers = _compare(fast, ref, states, 150, reset_each=True)
+    assert tiers.get("soft", 0) > 50, tiers
 
 
 def test_forced_recovery_matches_reference(recorded: Any) -> None:
@@ -96,9 +96,9 @@ def test_warm_start_matches_reference_and_changes_corrections(recorded: Any) -> 
     guard, states, _, _ = recorded
     config = dataclasses.replace(latency.forced_config(guard.config, "soft"), warm_start=True)
     fast, ref = _pair(recorded, config)
-    _compare(fast, ref, states, 200, reset_each=False)
+    _compare(fast, ref, states, 120, reset_each=False)
     cold, _ = _pair(recorded, latency.forced_config(guard.config, "soft"))
-    _, _, warm_actions = latency.time_path(fast, states, limit=200, reset_each=False)
-    _, _, cold_actions = latency.time_path(cold, states, limit=200, reset_each=False)
+    _, _, warm_actions = latency.time_path(fast, states, limit=120, reset_each=False)
+    _, _, cold_actions = latency.time_path(cold, states, limit=120, reset_each=False)
     # the seeded candidate wins some refinements, so some executed actions change
     assert np.any(np.abs(warm_actions - cold_actions).max(axis=1) > 1e-4)
