@@ -134,7 +134,7 @@ def distance_time_series(data: dict[str, Any], path: Path) -> Path:
 
 
 def _draw_box(ax: Any, centre: np.ndarray, half: np.ndarray, yaw: float = 0.0) -> None:
-    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # type: ignore[import-untyped]
 
     signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
     c, s = np.cos(yaw), np.sin(yaw)
