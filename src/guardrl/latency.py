@@ -129,13 +129,20 @@ def time_path(guard: Guardrail, states: RecordedStates, limit: int | None = None
 
     ``reset_each`` releases the lock before every state (so a forced Recovery path times
     the emergency test each time); otherwise the lock and warm start are reset at episode
-    starts only.
+    starts only. One untimed warm-up decision comes first (then the candidate generator is
+    reseeded), so the decisions are those of a fresh guard.
     """
     n = len(states) if limit is None else min(limit, len(states))
     starts = set(states.episode_starts.tolist())
     seconds: list[float] = []
     tiers: dict[str, int] = {}
     actions = np.empty((n, states.nominal.shape[1]), dtype=np.float32)
+    # one untimed decision first: the process's first call of each compiled kernel loads
+    # it (numba's cache), which is start-up cost, not per-decision cost
+    guard.decide(states.features[0], states.nominal[0], float(states.clearance[0]),
+                 float(states.approach[0]))
+    if hasattr(guard, "reseed"):
+        guard.reseed()
     guard.reset()
     for i in range(n):
         if reset_each or i in starts:
