@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 
 .PHONY: test demo lint venv clean bench-alloc bench-latency bench-robustness-recovery-scale2 bench-pointmaze bench-pointmaze-medium bench-pointmaze-large \
 	bench-guard-pointmaze-medium bench-guard-pointmaze-large \
-	bench-baselines-pointmaze-medium bench-baselines-pointmaze-large bench-metaworld bench-panda
+	bench-baselines-pointmaze-medium bench-baselines-pointmaze-large bench-metaworld bench-panda bench-panda-variants
 
 venv: $(STAMP)
 
@@ -106,6 +106,29 @@ bench-robustness-recovery-scale2: $(STAMP)
 		--online.total-steps $(ONLINE_STEPS) --online.seed 0 --recovery.scale 2.0 --no-progress
 	OMP_NUM_THREADS=1 $(BIN)/guardrl robustness pointmaze-medium --run-dir runs/pointmaze-medium-rscale2 \
 		--results-dir results/ablations/recovery_scale2 --no-progress
+
+# Panda variants (README), after bench-panda: the same pipeline with ε_unsafe = 0.04 m in
+# the soft labels (the preset keeps ε_unsafe = ε_coll), same nominal and seeds; then both
+# guards trained on to 60,000 online steps (copies of the 30,000-step runs, resumed).
+PV := runs/panda-reach-obstacle-unsafe04
+bench-panda-variants: $(STAMP)
+	mkdir -p $(PV)/nominal && cp runs/panda-reach-obstacle/nominal/*.* $(PV)/nominal/
+	OMP_NUM_THREADS=1 $(BIN)/guardrl collect panda-reach-obstacle --run-dir $(PV) \
+		--collect.labels.unsafe-threshold 0.04 --no-progress
+	OMP_NUM_THREADS=1 $(BIN)/guardrl train-critic panda-reach-obstacle --run-dir $(PV) \
+		--no-shuffled-control --results-dir $(PV)/results --no-progress
+	OMP_NUM_THREADS=1 $(BIN)/guardrl train-guard panda-reach-obstacle --run-dir $(PV) \
+		--online.total-steps 30000 --no-progress
+	OMP_NUM_THREADS=1 $(BIN)/guardrl evaluate panda-reach-obstacle --run-dir $(PV) --training-seeds 0 \
+		--episodes 100 --protocol guardrail_unsafe04 --results-dir results --no-progress
+	for v in panda-reach-obstacle panda-reach-obstacle-unsafe04; do rm -rf runs/$$v-60k && \
+		mkdir -p runs/$$v-60k && cp -r runs/$$v/dataset runs/$$v/critic runs/$$v/online runs/$$v/nominal runs/$$v-60k/ && \
+		OMP_NUM_THREADS=1 $(BIN)/guardrl train-guard panda-reach-obstacle --run-dir runs/$$v-60k \
+		--online.total-steps 60000 --no-progress || exit 1; done
+	OMP_NUM_THREADS=1 $(BIN)/guardrl evaluate panda-reach-obstacle --run-dir runs/panda-reach-obstacle-60k \
+		--training-seeds 0 --episodes 100 --protocol guardrail_60k --results-dir results --no-progress
+	OMP_NUM_THREADS=1 $(BIN)/guardrl evaluate panda-reach-obstacle --run-dir runs/panda-reach-obstacle-unsafe04-60k \
+		--training-seeds 0 --episodes 100 --protocol guardrail_unsafe04_60k --results-dir results --no-progress
 
 # Heap memory per guard decision (leak check + transient peak), from the demo artifacts.
 bench-alloc: $(STAMP)
