@@ -275,9 +275,8 @@ def test_deploy_overrides_change_only_the_named_fields(tiny_mw_run) -> None:  # 
     args = (TASK, online_dir(tiny_mw_run, 0), tiny_mw_run / "critic" / "critic.pt", "guardrail",
             low, high)
     trained = load_guard(*args)
-    deployed = load_guard(*args, {"guard": {"hard_high": 0.42, "hard_low": 0.1},
-                                  "recovery": {"scale": 2.0}})
-    assert trained.config.hard_high == 0.92 and deployed.config.hard_high == 0.42
+    deployed = load_guard(*args, {"guard": {"hard_high": 0.3}, "recovery": {"scale": 1.0}})
+    assert trained.config.hard_high == 0.42 and deployed.config.hard_high == 0.3
     assert deployed.config.recovery_threshold == trained.config.recovery_threshold
     only_hard = load_guard(*args[:3], "recovery_only", low, high, {"guard": {"hard_high": 0.9}})
     assert only_hard.config.soft_correction is False  # the variant switch still applies

@@ -113,24 +113,38 @@ def online_stage(task_name: str) -> OnlineStage:
 
 
 def metaworld_online_stage() -> OnlineStage:
-    """Table B.6 (robot-arm manipulation), the configuration the guard is trained with.
+    """Table B.6 (robot-arm manipulation), with two changes forced by choices made elsewhere:
+
+    * Q_H thresholds on our γ_H = 0.90 scale. Table B.6's θ_H^high 0.92, θ_H^low 0.80 and
+      θ_rec 0.97 are Q_H levels of a γ_H = 0.99 critic (Table B.1); our critics use
+      γ_H = 0.90 (see :func:`critic_config`), on which 0.92 is reached only about one step
+      before contact. Each threshold is mapped to the same look-ahead horizon,
+      θ' = 0.90^k with k = ln θ / ln 0.99: θ_H^high 0.92 → 0.42 (k ≈ 8 steps),
+      θ_H^low 0.80 → 0.10 (k ≈ 22), θ_rec 0.97 → 0.73 (k ≈ 3).
+    * Recovery residual scale 2 (the width of the [-1, 1] box; the thesis gives none for the
+      arm): a Meta-World action is a mocap displacement, and with scale 1 a residual can at
+      best cancel a nominal pushing into the wall at full thrust (a = +1), never reverse it,
+      so Recovery stalls in contact.
+
+    Chosen on 20 training-pool instances with a guard trained on the unmodified Table B.6
+    values (hard-frame ratio / collision-free instances: as trained 0.118 / 0; residual
+    scale 2 only 0.053 / 1; mapped thresholds only 0.018 / 12; both 0.013 / 12).
 
     Choices the table leaves open: the Recovery lock is released at 0.08 m clearance
     (δ_enter 0.05 m + 3 cm hysteresis); the geometric Recovery losses apply within
     d_thr = 0.10 m, the same distance as the z-lift gate; the escape amplitude a_max stays
-    1 and a_lift = 0.5 is the lift added in the gate; residual scale 1. The deployed guard
-    differs in its thresholds and residual scale: see :data:`METAWORLD_DEPLOY`."""
+    1 and a_lift = 0.5 is the lift added in the gate."""
     online = OnlineConfig(total_steps=200_000, buffer_size=300_000, offline_ratio=0.25,
                           soft_n_step=5, update_every=2, update_after=2_000,
                           intervention_start=20_000, reference_sync=40_000)
-    guard = GuardConfig(approach_threshold=0.0, hard_high=0.92, hard_low=0.80,
+    guard = GuardConfig(approach_threshold=0.0, hard_high=0.42, hard_low=0.10,
                         soft_threshold=5.0, uncertainty_threshold=0.30,
-                        recovery_threshold=0.97, recovery_enter=0.05, recovery_exit=0.08,
+                        recovery_threshold=0.73, recovery_enter=0.05, recovery_exit=0.08,
                         candidates=64, projection_steps=8, trust_radius=0.5, step_size=0.05,
                         hard_loss_weight=12.0, soft_loss_weight=0.1, action_weight=1.0,
                         hinge_ratio=0.9, score_soft_weight=0.1, score_distance_weight=4.0,
                         feasibility_margin=5e-4)
-    recovery = RecoveryConfig(learning_rate=1e-4, soft_weight=0.2, safe_weight=0.5,
+    recovery = RecoveryConfig(scale=2.0, learning_rate=1e-4, soft_weight=0.2, safe_weight=0.5,
                               wall_weight=5.0, imitation_weight=3.0, wall_distance=0.10,
                               lift_amplitude=0.5, lift_distance=0.10, lift_weak_z=0.2)
     return OnlineStage(task=METAWORLD, run_dir=RUNS / METAWORLD, online=online, guard=guard,
@@ -160,33 +174,9 @@ def panda_online_stage() -> OnlineStage:
                        recovery=recovery)
 
 
-METAWORLD_DEPLOY = {"guard": {"hard_high": 0.42, "hard_low": 0.10, "recovery_threshold": 0.73},
-                    "recovery": {"scale": 2.0}}
-"""How the Meta-World guard is deployed (evaluation), over its Table B.6 training config:
-
-* Q_H thresholds on our γ_H = 0.90 scale. Table B.6's θ_H^high 0.92, θ_H^low 0.80 and
-  θ_rec 0.97 are Q_H levels of a γ_H = 0.99 critic (Table B.1); our critics use
-  γ_H = 0.90 (see :func:`critic_config`), on which 0.92 is reached only about one step
-  before contact. Each threshold is mapped to the same look-ahead horizon,
-  θ' = 0.90^k with k = ln θ / ln 0.99: θ_H^high 0.92 → 0.42 (k ≈ 8 steps),
-  θ_H^low 0.80 → 0.10 (k ≈ 22), θ_rec 0.97 → 0.73 (k ≈ 3).
-* Recovery residual scale 2 (the width of the [-1, 1] box; the thesis gives none for the
-  arm): a Meta-World action is a mocap displacement, and with scale 1 a residual can at
-  best cancel a nominal pushing into the wall at full thrust (a = +1), never reverse it,
-  so Recovery stalls in contact. The trained actor's tanh(μ) is kept; only its amplitude.
-
-Chosen on 20 training-pool instances with the guard trained on the Table B.6 config
-(hard-frame ratio / collision-free instances: as trained 0.118 / 0; scale 2 only
-0.053 / 1; mapped thresholds only 0.018 / 12; both 0.013 / 12). Training with these
-values from the start was too slow for this session's budget (soft corrections inside
-every policy-consistent target batch)."""
-
-
 def paired_stage(task_name: str) -> PairedStage:
     """Meta-World evaluation protocols (Sec. 5.3): paired K = 150 or official MT1 50."""
-    deploy = METAWORLD_DEPLOY if task_name == METAWORLD else {}
-    return PairedStage(task=task_name, run_dir=RUNS / task_name, results_dir=RESULTS,
-                       deploy=deploy)
+    return PairedStage(task=task_name, run_dir=RUNS / task_name, results_dir=RESULTS)
 
 
 def calibration_stage(task_name: str) -> CalibrationStage:
