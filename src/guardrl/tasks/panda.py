@@ -8,8 +8,8 @@ before handing them to :class:`panda_gym.envs.robots.panda.Panda`. Two fixed, ph
 plates (depth 0.12 m along x, thickness 0.02 m along y, height 0.40 m, standing on the
 table) form a 0.28 m passage between A and B whose axis points radially away from the
 robot's base; B lies on the passage's lane and A up to :data:`PASSAGE_OFFSET` across it,
-so a straight A→B reach enters the passage close to one plate (a straight-line policy
-comes within ε_coll in about 60% of episodes, the scripted expert in about 7%).
+so a straight A→B reach often enters the passage within ε_coll of a plate, while the
+scripted expert (which first moves onto the lane) rarely does.
 
 The env's observation is the 15-D flat vector of Table A.2,
 ``[p_ee, v_ee, goal, goal − p_ee, passage − p_ee]`` (positions in m, velocity in m/s, goal
