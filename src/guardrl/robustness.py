@@ -342,12 +342,13 @@ def run_robustness(task_name: str, run_dir: Path, training_seed: int = 0, episod
     """Unguarded nominal and guardrail under every fault and compromised nominal.
 
     Both methods run on the same :func:`~guardrl.evaluate.eval_seeds` seeds per condition.
-    ``run_dir`` holds ``nominal/actor.pt``, ``critic/critic.pt`` and
+    ``run_dir`` holds ``nominal/actor.pt`` (any nominal kind), ``critic/critic.pt`` and
     ``online/seed<training_seed>/``. Compromised conditions carry ``hard_frame_ratio_ratio``
     = guarded / unguarded hard-frame ratio (None where the unguarded one is 0).
     """
     from guardrl.evaluate import Stopwatch, eval_seeds, evaluate_policy, machine_info
-    from guardrl.nominal.bc import box_bounds, load_nominal, make_nominal
+    from guardrl.nominal.bc import box_bounds
+    from guardrl.nominal.load import load_run_nominal
     from guardrl.pipeline import git_commit, load_guard, online_dir
     from guardrl.tasks import make_task
 
@@ -358,14 +359,14 @@ def run_robustness(task_name: str, run_dir: Path, training_seed: int = 0, episod
     clock = Stopwatch()
     task = make_task(task_name)
     run_dir = Path(run_dir)
-    actor, _ = load_nominal(run_dir / "nominal" / "actor.pt")
+    make_nominal = load_run_nominal(task, run_dir)  # BC or SAC+HER, by checkpoint format
     env = task.make_env()
     low, high = box_bounds(env)
     env.close()
     seeds = eval_seeds(episodes)
 
     def base_nominal(env: Any, kind: str | None) -> Any:
-        nominal = make_nominal(task, env, actor)
+        nominal = make_nominal(env)
         if kind is None:
             return nominal
         seeker = CollisionSeeker(task, env, low, high)
