@@ -216,20 +216,16 @@ def save_nominal(path: Path, actor: BCActor, config: BCConfig, task_name: str) -
 
 def load_nominal(path: Path) -> tuple[BCActor, dict[str, Any]]:
     """Load an actor checkpoint; raises :class:`ArtifactError` naming what is wrong."""
-    path = Path(path)
-    if not path.is_file():
-        raise ArtifactError(
-            f"no nominal checkpoint at {path}; run `guardrl train-nominal TASK` first"
-        )
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises several types for bad files
-        raise ArtifactError(
-            f"{path} is not a readable checkpoint (truncated or not a torch file): {exc}"
-        ) from exc
-    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
-        raise ArtifactError(f"{path} is not a guardrl BC nominal checkpoint (format {found!r})")
+    from guardrl.nominal.load import read_checkpoint
+
+    return actor_from_payload(read_checkpoint(path), path)
+
+
+def actor_from_payload(payload: dict[str, Any], path: Path) -> tuple[BCActor, dict[str, Any]]:
+    """The frozen actor and metadata of a read checkpoint ``payload`` (from ``path``)."""
+    if payload.get("format") != CHECKPOINT_FORMAT:
+        raise ArtifactError(f"{path} is not a guardrl BC nominal checkpoint "
+                            f"(format {payload.get('format')!r})")
     state = payload["state_dict"]
     actor = BCActor(payload["obs_dim"], payload["action_dim"], payload["hidden_dim"],
                     state["low"].numpy(), state["high"].numpy())

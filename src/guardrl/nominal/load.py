@@ -46,7 +46,7 @@ def load_frozen_nominal(task: Task, checkpoint: Path) -> Callable[[Any], Any]:
     payload = read_checkpoint(checkpoint)
     found = payload.get("format")
     if found == bc.CHECKPOINT_FORMAT:
-        actor, _ = bc.load_nominal(checkpoint)
+        actor, _ = bc.actor_from_payload(payload, checkpoint)
         return lambda env: bc.make_nominal(task, env, actor)
     if found == sac_her.CHECKPOINT_FORMAT:
         policy, meta = sac_her.load_sac_her(payload, checkpoint)
