@@ -88,9 +88,6 @@ BOX_TOLERANCE = 1e-6
 _SOFT_CHUNK = 16
 """States whose soft corrections are computed together (bounds the candidate buffers)."""
 
-_LOGIT_CLIP = 80.0
-"""Logits are clipped to ±80 before ``exp`` (sigmoid is exactly 0/1 in float32 there)."""
-
 _F32 = np.float32
 
 
@@ -528,16 +525,6 @@ def _linear_stack(net: object, what: str) -> tuple[list[np.ndarray], list[np.nda
                 f"{what}: layer {i} is {type(m).__name__}, expected only Linear and ReLU"
             )
     return weights, biases
-
-
-def _sigmoid_into(x: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """Overflow-free sigmoid ``1 / (1 + exp(-x))`` written into ``out``."""
-    np.clip(x, -_LOGIT_CLIP, _LOGIT_CLIP, out=out)
-    np.negative(out, out=out)
-    np.exp(out, out=out)
-    out += 1.0
-    np.reciprocal(out, out=out)
-    return out
 
 
 class _TwinViews(NamedTuple):
@@ -1684,7 +1671,6 @@ class Guardrail:
             lock.offset[done] = a_soft[accepted] - nom[accepted]
 
 
-_EMPTY = np.zeros(0, dtype=np.int64)
 _NO_WARM = np.zeros(0, dtype=bool)
 _NOMINAL, _GATED, _SOFT, _SOFT_REJECTED, _RECOVERY = (
     int(t) for t in (Tier.NOMINAL, Tier.GATED, Tier.SOFT, Tier.SOFT_REJECTED, Tier.RECOVERY))
