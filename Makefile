@@ -111,27 +111,17 @@ bench-robustness-recovery-scale2: $(STAMP)
 # 0.08 m (= d_safe) in the soft labels (the preset keeps ε_unsafe = ε_coll), same nominal
 # and seeds; then the preset and 0.04 m guards
 # trained on to 60,000 online steps (copies of the 30,000-step runs, resumed).
-PV := runs/panda-reach-obstacle-unsafe04
-PV8 := runs/panda-reach-obstacle-unsafe08
 bench-panda-variants: $(STAMP)
-	mkdir -p $(PV)/nominal && cp runs/panda-reach-obstacle/nominal/*.* $(PV)/nominal/
-	OMP_NUM_THREADS=1 $(BIN)/guardrl collect panda-reach-obstacle --run-dir $(PV) \
-		--collect.labels.unsafe-threshold 0.04 --no-progress
-	OMP_NUM_THREADS=1 $(BIN)/guardrl train-critic panda-reach-obstacle --run-dir $(PV) \
-		--no-shuffled-control --results-dir $(PV)/results --no-progress
-	OMP_NUM_THREADS=1 $(BIN)/guardrl train-guard panda-reach-obstacle --run-dir $(PV) \
-		--online.total-steps 30000 --no-progress
-	OMP_NUM_THREADS=1 $(BIN)/guardrl evaluate panda-reach-obstacle --run-dir $(PV) --training-seeds 0 \
-		--episodes 100 --protocol guardrail_unsafe04 --results-dir results --no-progress
-	mkdir -p $(PV8)/nominal && cp runs/panda-reach-obstacle/nominal/*.* $(PV8)/nominal/
-	OMP_NUM_THREADS=1 $(BIN)/guardrl collect panda-reach-obstacle --run-dir $(PV8) \
-		--collect.labels.unsafe-threshold 0.08 --no-progress
-	OMP_NUM_THREADS=1 $(BIN)/guardrl train-critic panda-reach-obstacle --run-dir $(PV8) \
-		--no-shuffled-control --results-dir $(PV8)/results --no-progress
-	OMP_NUM_THREADS=1 $(BIN)/guardrl train-guard panda-reach-obstacle --run-dir $(PV8) \
-		--online.total-steps 30000 --no-progress
-	OMP_NUM_THREADS=1 $(BIN)/guardrl evaluate panda-reach-obstacle --run-dir $(PV8) --training-seeds 0 \
-		--episodes 100 --protocol guardrail_unsafe08 --results-dir results --no-progress
+	for u in 04 08; do rd=runs/panda-reach-obstacle-unsafe$$u && \
+		mkdir -p $$rd/nominal && cp runs/panda-reach-obstacle/nominal/*.* $$rd/nominal/ && \
+		OMP_NUM_THREADS=1 $(BIN)/guardrl collect panda-reach-obstacle --run-dir $$rd \
+			--collect.labels.unsafe-threshold 0.$$u --no-progress && \
+		OMP_NUM_THREADS=1 $(BIN)/guardrl train-critic panda-reach-obstacle --run-dir $$rd \
+			--no-shuffled-control --results-dir $$rd/results --no-progress && \
+		OMP_NUM_THREADS=1 $(BIN)/guardrl train-guard panda-reach-obstacle --run-dir $$rd \
+			--online.total-steps 30000 --no-progress && \
+		OMP_NUM_THREADS=1 $(BIN)/guardrl evaluate panda-reach-obstacle --run-dir $$rd --training-seeds 0 \
+			--episodes 100 --protocol guardrail_unsafe$$u --results-dir results --no-progress || exit 1; done
 	for v in panda-reach-obstacle panda-reach-obstacle-unsafe04; do rm -rf runs/$$v-60k && \
 		mkdir -p runs/$$v-60k && cp -r runs/$$v/dataset runs/$$v/critic runs/$$v/online runs/$$v/nominal runs/$$v-60k/ && \
 		OMP_NUM_THREADS=1 $(BIN)/guardrl train-guard panda-reach-obstacle --run-dir runs/$$v-60k \
