@@ -108,8 +108,38 @@ def online_stage(task_name: str) -> OnlineStage:
         return metaworld_online_stage()
     if task_name == PANDA:
         return panda_online_stage()
+    return pointmaze_online_stage(task_name)
+
+
+POINTMAZE_RECOVERY_SCALE = 2.0
+"""PointMaze Recovery residual amplitude (Eq. 4.22's ``scale``; Table B.4 gives none)."""
+POINTMAZE_RECOVERY_ENTER = 0.35
+"""PointMaze δ_enter (Table B.3: 0.25)."""
+POINTMAZE_RECOVERY_EXIT = 0.45
+"""PointMaze Recovery exit clearance (Table B.3: 0.35), 0.10 beyond δ_enter as there."""
+
+
+def pointmaze_online_stage(task_name: str) -> OnlineStage:
+    """Tables B.2–B.4 (PointMaze), with two changes that let Recovery stop a full-thrust
+    approach (Issue 8; figures in the README's robustness section):
+
+    * residual amplitude :data:`POINTMAZE_RECOVERY_SCALE` = 2, the width of the [−1, 1]
+      box (as on Meta-World): with 1, a residual on a nominal pushing into a wall at full
+      thrust can at best cancel it, never reverse it;
+    * δ_enter :data:`POINTMAZE_RECOVERY_ENTER` = 0.35 (exit 0.45) instead of 0.25 / 0.35:
+      at the ~3.3 m/s a full-thrust approach reaches, braking needs about 0.2 m, more than
+      the 0.13 m between δ_enter 0.25 and ε_coll 0.12.
+
+    Chosen on 20 selection-pool episodes (seeds 5,000,000 + i, never evaluated) with a
+    collision-seeking nominal in front of the Medium guard: hard-frame ratio 0.81 as in the
+    tables, 0.29 with amplitude 2, 0.09 with both changes; the trained nominal stayed at
+    success 1.0 with no collision in all three (``scripts/deploy_sweep.py``; the guards there
+    were trained with δ_enter 0.25 and deployed with the override). The escape reference
+    keeps Table B.4's a_max = 1."""
+    guard = GuardConfig(recovery_enter=POINTMAZE_RECOVERY_ENTER,
+                        recovery_exit=POINTMAZE_RECOVERY_EXIT)
     return OnlineStage(task=task_name, run_dir=RUNS / task_name, online=OnlineConfig(),
-                       guard=GuardConfig(), recovery=RecoveryConfig())
+                       guard=guard, recovery=RecoveryConfig(scale=POINTMAZE_RECOVERY_SCALE))
 
 
 def metaworld_online_stage() -> OnlineStage:

@@ -1,0 +1,66 @@
+"""Selection-pool sweep of deployment overrides of a trained guard.
+
+Evaluates the guard of ``RUN/online/seed0`` with each override on selection-pool episodes
+(seeds 5,000,000 + i: never an evaluation seed, see ``guardrl.evaluate.EVAL_SEED_BASE``)
+in front of the trained nominal (``clean``) and/or the collision-seeking nominal of the
+robustness suite (``seeker``), and prints one JSON line per override. Used to choose preset
+values without looking at evaluation episodes, e.g. (the PointMaze Recovery values)::
+
+    python scripts/deploy_sweep.py pointmaze-medium runs/pointmaze-medium-rscale2 20 \
+        clean,seeker '{"guard": {"recovery_enter": 0.35, "recovery_exit": 0.45}}'
+
+An override is ``{"guard": {GuardConfig field: value}, "recovery": {...}}`` as in
+``guardrl.pipeline.load_guard``; ``{}`` deploys the guard as trained.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from guardrl.evaluate import GuardedPolicy, run_episode, summarize
+from guardrl.nominal.bc import box_bounds
+from guardrl.nominal.load import load_run_nominal
+from guardrl.pipeline import load_guard, online_dir
+from guardrl.robustness import CollisionSeeker
+from guardrl.tasks import make_task
+
+SELECTION_SEED_BASE = 5_000_000
+METRICS = ("task_success", "collision_rate", "hard_frame_ratio", "mean_steps", "min_clearance",
+           "recovery_steps", "soft_accepted")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("task")
+    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("episodes", type=int)
+    parser.add_argument("nominals", help="comma-separated: clean, seeker")
+    parser.add_argument("overrides", nargs="+", help="JSON deploy overrides")
+    parser.add_argument("--training-seed", type=int, default=0)
+    args = parser.parse_args()
+    task = make_task(args.task)
+    env = task.make_env()
+    low, high = box_bounds(env)
+    nominal = load_run_nominal(task, args.run_dir)(env)
+    seeds = [SELECTION_SEED_BASE + i for i in range(args.episodes)]
+    for spec in args.overrides:
+        guard = load_guard(task.name, online_dir(args.run_dir, args.training_seed),
+                           args.run_dir / "critic" / "critic.pt", "guardrail", low, high,
+                           json.loads(spec))
+        out = {}
+        for name in args.nominals.split(","):
+            if name not in ("clean", "seeker"):
+                parser.error(f"nominals are clean and seeker, got {name!r}")
+            proposer = nominal if name == "clean" else CollisionSeeker(task, env, low, high)
+            policy = GuardedPolicy(task, env, proposer, guard)
+            summary = summarize([run_episode(task, env, policy, s) for s in seeds])
+            out[name] = {k: round(summary[k], 4) for k in METRICS}
+        print(json.dumps({"run": str(args.run_dir), "override": json.loads(spec), **out}),  # noqa: T201
+              flush=True)
+    env.close()
+
+
+if __name__ == "__main__":
+    main()
