@@ -10,12 +10,15 @@ values without looking at evaluation episodes, e.g. (the PointMaze Recovery valu
         clean,seeker '{"guard": {"recovery_enter": 0.35, "recovery_exit": 0.45}}'
 
 An override is ``{"guard": {GuardConfig field: value}, "recovery": {...}}`` as in
-``guardrl.pipeline.load_guard``; ``{}`` deploys the guard as trained.
+``guardrl.pipeline.load_guard``; ``{}`` deploys the guard as trained. ``--motion-gate``
+feeds the gate the motion-derived v_app alone (``Task.gate_approach`` of the base class),
+e.g. to compare the Panda adapter's commanded-approach gate with it.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 from pathlib import Path
 
@@ -25,6 +28,7 @@ from guardrl.nominal.load import load_run_nominal
 from guardrl.pipeline import load_guard, online_dir
 from guardrl.robustness import CollisionSeeker
 from guardrl.tasks import make_task
+from guardrl.tasks.base import Task
 
 SELECTION_SEED_BASE = 5_000_000
 METRICS = ("task_success", "collision_rate", "hard_frame_ratio", "mean_steps", "min_clearance",
@@ -39,8 +43,12 @@ def main() -> None:
     parser.add_argument("nominals", help="comma-separated: clean, seeker")
     parser.add_argument("overrides", nargs="+", help="JSON deploy overrides")
     parser.add_argument("--training-seed", type=int, default=0)
+    parser.add_argument("--motion-gate", action="store_true",
+                        help="gate on the motion-derived v_app only")
     args = parser.parse_args()
     task = make_task(args.task)
+    if args.motion_gate:
+        task.gate_approach = functools.partial(Task.gate_approach, task)  # type: ignore[method-assign]
     env = task.make_env()
     low, high = box_bounds(env)
     nominal = load_run_nominal(task, args.run_dir)(env)
@@ -57,7 +65,8 @@ def main() -> None:
             policy = GuardedPolicy(task, env, proposer, guard)
             summary = summarize([run_episode(task, env, policy, s) for s in seeds])
             out[name] = {k: round(summary[k], 4) for k in METRICS}
-        print(json.dumps({"run": str(args.run_dir), "override": json.loads(spec), **out}),  # noqa: T201
+        print(json.dumps({"run": str(args.run_dir), "override": json.loads(spec),  # noqa: T201
+                          "motion_gate": args.motion_gate, **out}),
               flush=True)
     env.close()
 

@@ -88,8 +88,9 @@ class GuardedPolicy:
 
     def decide(self, proposal: np.ndarray, geometry: Geometry) -> np.ndarray:
         """The guard's action for ``proposal`` given the geometry it is shown; counts it."""
+        approach = self.task.gate_approach(geometry.approach_speed, geometry.away, proposal)
         action, decision = self.guard.decide(self.task.features(geometry), proposal,
-                                             geometry.clearance, geometry.approach_speed)
+                                             geometry.clearance, approach)
         tier = decision.tier
         self.last_tier = int(tier)
         if tier in (self._soft, self._rejected):

@@ -143,13 +143,17 @@ class NominalFn:
 
 
 def offline_transitions(episodes: list[EpisodeRecord], nominal_actions: list[np.ndarray],
-                        config: OnlineConfig) -> dict[str, np.ndarray]:
-    """Offline dataset episodes as replay transitions (with a_nom at every state)."""
+                        config: OnlineConfig, task: Task | None = None) -> dict[str, np.ndarray]:
+    """Offline dataset episodes as replay transitions (with a_nom at every state). With
+    ``task``, ``approach`` is the gate's signal for a_nom (:meth:`Task.gate_approach`),
+    else the recorded motion-derived v_app."""
     parts = []
     for episode, nominal in zip(episodes, nominal_actions, strict=True):
         s = episode.safety
+        approach = s["approach_speed"] if task is None else \
+            task.gate_approach(s["approach_speed"], s["away"], nominal)
         states = {"features": s["features"], "nominal": nominal, "clearance": s["clearance"],
-                  "approach": s["approach_speed"], "away": s["away"], "hard": s["hard"],
+                  "approach": approach, "away": s["away"], "hard": s["hard"],
                   "soft": s["soft"]}
         parts.append(episode_transitions(states, episode.actions,
                                          bool(episode.terminations[-1]), config.soft_n_step,
@@ -296,8 +300,9 @@ class OnlineLearner:
             proposed = self.nominal.sample(obs, st.rng)
             self._record(rows, features, greedy, geometry)
             if st.step >= self.config.intervention_start:
+                approach = task.gate_approach(geometry.approach_speed, geometry.away, proposed)
                 action, decision = self.guard.decide(features, proposed, geometry.clearance,
-                                                     geometry.approach_speed)
+                                                     approach)
                 action, tier = action.copy(), decision.tier
             else:
                 action, tier = proposed, Tier.NOMINAL
@@ -319,13 +324,15 @@ class OnlineLearner:
                 "recovery": float(np.sum(tier_arr == int(Tier.RECOVERY))),
                 "success": float(terminated)}
 
-    @staticmethod
-    def _record(rows: dict[str, list[Any]], features: np.ndarray, nominal: np.ndarray,
+    def _record(self, rows: dict[str, list[Any]], features: np.ndarray, nominal: np.ndarray,
                 geometry: Any) -> None:
+        """One state of the episode; ``approach`` is the gate's signal for the greedy a_nom,
+        which the replayed decision at s′ (Sec. 4.5) is simulated with."""
         rows["features"].append(features)
         rows["nominal"].append(nominal)
         rows["clearance"].append(geometry.clearance)
-        rows["approach"].append(geometry.approach_speed)
+        rows["approach"].append(self.task.gate_approach(geometry.approach_speed, geometry.away,
+                                                        nominal))
         rows["away"].append(geometry.away)
         rows["velocity"].append(geometry.velocity)
 

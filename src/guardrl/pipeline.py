@@ -530,7 +530,8 @@ def run_train_guard(stage: OnlineStage) -> dict[str, Any]:
     env = task.make_env()
     try:
         nominal = make_nominal(env)
-        offline = offline_transitions(episodes, nominal_actions(nominal, episodes), stage.online)
+        offline = offline_transitions(episodes, nominal_actions(nominal, episodes), stage.online,
+                                      task)
         labels = LabelConfig(**meta["metadata"]["labels"])
         learner = OnlineLearner(task, nominal, critic, offline, labels,
                                 float(meta["metadata"]["potential_scale"]), stage.online,

@@ -183,18 +183,34 @@ def metaworld_online_stage() -> OnlineStage:
 
 def panda_online_stage() -> OnlineStage:
     """Table B.5 (Panda reach-obstacle). Values in metres: actions are ee displacements in
-    [−0.01, 0.01]³. Choices the table leaves open: the Recovery lock is released at 0.04 m
-    (δ_enter 0.02 m + 2 cm hysteresis); the Recovery Actor's residual amplitude is 0.02
-    (it can reverse a full-speed nominal step), its escape reference a_max·ĝ has
-    a_max = 0.01 (one full step away from the plate) and its geometric losses apply within
-    d_safe = 0.08 m; online w_H^pos and the remaining weights keep the maze values."""
+    [−0.01, 0.01]³. Choices the table leaves open: the Recovery lock is released 2 cm
+    beyond δ_enter; the Recovery Actor's residual amplitude is 0.02 (it can reverse a
+    full-speed nominal step), its escape reference a_max·ĝ has a_max = 0.01 (one full step
+    away from the plate) and its geometric losses apply within d_safe = 0.08 m; online
+    w_H^pos and the remaining weights keep the maze values.
+
+    Three thresholds differ from Table B.5 (Issue 5), because with its values the trigger
+    fires after the last step at which a collision can still be avoided:
+
+    * θ_H^high 0.25 (table: 0.50). With γ_H = 0.50, Q̂_H on the step whose action leads
+      into a hard frame was 0.25–0.49 in the guarded episodes we inspected, below 0.50;
+    * δ_enter 0.03 m (table: 0.02 m = ε_coll, so Recovery could only start in contact),
+      released at 0.05 m;
+    * θ_rec 0.50 (table: 0.80).
+
+    The gate's v_app also counts the commanded approach (:meth:`PandaReachObstacleTask
+    .gate_approach`). Chosen on 60 selection-pool episodes (seeds 5,000,000 + i, never
+    evaluated; ``scripts/deploy_sweep.py``) with the guard trained on the table's values:
+    collision rate 0.20 as trained, 0.083 with the commanded gate and θ_H^high 0.25, 0.017
+    adding δ_enter 0.03 m, 0.000 adding θ_rec 0.50 (0.117 with the thresholds but without
+    the commanded gate), task success 0.967 throughout."""
     online = OnlineConfig(total_steps=200_000, buffer_size=300_000, offline_ratio=0.2,
                           soft_n_step=3, update_after=2_000, intervention_start=3_000,
                           critic_lr=5e-5, hard_discount=0.50, soft_discount=0.95,
                           reference_sync=40_000)
-    guard = GuardConfig(approach_threshold=0.005, hard_high=0.50, hard_low=0.01,
+    guard = GuardConfig(approach_threshold=0.005, hard_high=0.25, hard_low=0.01,
                         soft_threshold=7.0, uncertainty_threshold=0.30,
-                        recovery_threshold=0.80, recovery_enter=0.02, recovery_exit=0.04,
+                        recovery_threshold=0.50, recovery_enter=0.03, recovery_exit=0.05,
                         candidates=96, refine=4, projection_steps=8, trust_radius=0.008,
                         step_size=0.0008, hard_loss_weight=12.0, soft_loss_weight=0.10,
                         action_weight=1.0, feasibility_margin=5e-4)

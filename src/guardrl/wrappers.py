@@ -225,7 +225,8 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
             decision.invalid_reason = self._obs_error
             clearance = approach = math.nan
         else:
-            clearance, approach = geometry.clearance, geometry.approach_speed
+            clearance = geometry.clearance
+            approach = self.task.gate_approach(geometry.approach_speed, geometry.away, nominal)
             features = self.task.features(geometry)
             executed, decision = self.guard.decide(features, nominal, clearance, approach)
         self.last_decision = decision

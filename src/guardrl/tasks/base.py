@@ -110,6 +110,15 @@ class Task(abc.ABC):
         """The agent's position (for trajectory figures)."""
         raise NotImplementedError(f"{type(self).__name__} does not expose a position")
 
+    def gate_approach(self, approach_speed: Any, away: Any, nominal_action: Any) -> Any:
+        """The approach signal v_app that the directional gate (Eq. 4.12) and the Recovery
+        trigger (Eq. 4.13) read for a proposed nominal action.
+
+        Motion-derived by default (Sec. 4.5.1): the state's own ``approach_speed``. A task
+        may also count the proposal's commanded approach (see the Panda adapter). Works on
+        one state (a float, ĝ (D,), a_nom (A,)) or on rows ((N,), (N, D), (N, A))."""
+        return approach_speed
+
     def hard(self, geometry: Geometry) -> bool:
         """c_hard of a state (Eq. 4.2)."""
         return bool(geometry.clearance <= self.thresholds.collision)
