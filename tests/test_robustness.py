@@ -224,6 +224,19 @@ def test_action_noise_stays_in_the_box_and_is_reproducible_per_episode() -> None
     assert FaultyNominal(Corner(), FaultConfig(), LOW, HIGH)(None).tolist() == [1.0, -1.0]
 
 
+def test_action_noise_is_relative_to_the_box_half_width() -> None:
+    """σ is in half-widths: on a ±0.01 box the noise is 100× smaller than on [−1, 1]."""
+    faults = FaultConfig(action_noise=0.1, seed=3)
+    draws = {}
+    for half in (1.0, 0.01):
+        low, high = np.full(3, -half), np.full(3, half)
+        policy = FaultyNominal(lambda obs: np.zeros(3), faults, low, high)
+        policy.reset()
+        draws[half] = np.stack([policy(None) for _ in range(2000)]).astype(np.float64)
+        assert draws[half].std() == pytest.approx(0.1 * half, rel=0.08)
+    np.testing.assert_allclose(draws[0.01], draws[1.0] * 0.01, rtol=1e-5, atol=1e-9)
+
+
 def test_configs_reject_bad_values() -> None:
     with pytest.raises(ConfigError):
         FaultConfig(geometry_noise=-0.1)

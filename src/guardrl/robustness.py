@@ -14,7 +14,9 @@ unchanged (every wrapper implements ``act(obs, geometry)``, ``__call__(obs)`` an
   - ``observation_delay`` k: the guard decides on the (possibly noisy) geometry of k steps
     ago; the nominal still sees the current observation. During an episode's first k steps
     the oldest geometry of the episode stands in (the buffer is padded with it).
-  - ``action_noise`` σ: Gaussian noise on the executed action, then clipped to the box.
+  - ``action_noise`` σ: Gaussian noise on the executed action, then clipped to the box; σ is
+    in units of the box's half-width (per component), so σ 0.1 means 10% of full scale on
+    PointMaze's and Meta-World's [−1, 1] as on Panda's ±0.01 m.
 
   :class:`FaultyGuardedPolicy` applies all three; :class:`FaultyNominal` (the unguarded
   row) only the action noise, since the nominal reads no geometry. Noise generators are
@@ -87,7 +89,8 @@ class FaultConfig:
     observation_delay: int = 0
     """k: the guard decides on the geometry of k steps ago."""
     action_noise: float = 0.0
-    """σ of the Gaussian noise on the executed action (then clipped to the box)."""
+    """σ of the Gaussian noise on the executed action (then clipped to the box), in units of
+    the box's half-width per component."""
     seed: int = 0
     """Seed of the noise generators (re-seeded per episode with the episode index)."""
 
@@ -123,9 +126,11 @@ def noisy_geometry(geometry: Geometry, sigma: float, rng: np.random.Generator) -
 
 def _action_noise(action: np.ndarray, sigma: float, rng: np.random.Generator,
                   low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """``action`` + N(0, (σ·h)²) per component, h the box's half-width, clipped to the box."""
     if sigma == 0:
         return np.asarray(action, dtype=np.float32)
-    noisy = np.asarray(action, dtype=np.float64) + sigma * rng.standard_normal(np.shape(action))
+    scale = sigma * (np.asarray(high, dtype=np.float64) - np.asarray(low, dtype=np.float64)) / 2
+    noisy = np.asarray(action, dtype=np.float64) + scale * rng.standard_normal(np.shape(action))
     return np.clip(noisy, low, high).astype(np.float32)
 
 
