@@ -136,6 +136,39 @@ def test_features_follow_appendix_a(task, env) -> None:  # type: ignore[no-untyp
     assert np.linalg.norm(geometry.away) == pytest.approx(1.0, abs=1e-6)
 
 
+def test_gate_counts_the_commanded_approach(task, env) -> None:  # type: ignore[no-untyped-def]
+    """v_app for the gate is max(motion-derived, −ĝᵀa_nom / Δt): a hand moving away while its
+    nominal commands a step into the plate is not gated; one and many states agree."""
+    import types
+
+    from guardrl.evaluate import GuardedPolicy
+    from guardrl.guard import Tier
+    from guardrl.tasks.panda import CONTROL_DT
+
+    away = np.array([0.0, 1.0, 0.0])
+    into = np.array([0.0, -ACTION_LIMIT, 0.0], dtype=np.float32)
+    assert CONTROL_DT == pytest.approx(task.sim(env).sim.dt)
+    assert task.gate_approach(-0.05, away, into) == pytest.approx(ACTION_LIMIT / CONTROL_DT)
+    assert task.gate_approach(0.3, away, into) == pytest.approx(0.3)  # faster motion wins
+    assert task.gate_approach(-0.05, away, -into) == pytest.approx(-0.05)
+    rows = task.gate_approach(np.array([-0.05, 0.3]), np.stack([away, away]),
+                              np.stack([into, into]))
+    np.testing.assert_allclose(rows, [ACTION_LIMIT / CONTROL_DT, 0.3])
+    assert task.gate_approach(0.1, away, np.zeros(2)) == 0.1  # left to the guard to reject
+
+    seen: list[float] = []
+
+    class Recorder:
+        def decide(self, features, nominal, clearance, approach):  # type: ignore[no-untyped-def]
+            seen.append(approach)
+            return np.asarray(nominal), types.SimpleNamespace(tier=Tier.NOMINAL)
+
+    obs, _ = task.reset(env, 3)
+    geometry = dataclasses.replace(task.geometry(env, obs), away=away, approach_speed=-0.05)
+    GuardedPolicy(task, env, lambda o: into, Recorder()).decide(into, geometry)
+    assert seen == [pytest.approx(ACTION_LIMIT / CONTROL_DT)]
+
+
 def test_env_contract_and_two_stage_expert(task, env) -> None:  # type: ignore[no-untyped-def]
     """15-D flat obs, A then B with the stage switching once, success ends the episode, the
     dict observation is consistent, and the same seed gives the same layout."""
