@@ -86,13 +86,13 @@ bench-metaworld: $(STAMP)
 
 # Panda reach-obstacle (Issue 5 figures): every stage of `guardrl reproduce` (skipping those
 # done): dataset, SAC+HER nominal for task success (results/.../nominal.json, resumable),
-# offline critic, online guardrail (one training seed, as the thesis), Nominal vs Guardrail
+# offline critic, online guardrail (training seeds 0 and 1; the thesis uses one), Nominal vs Guardrail
 # on 100 held-out episodes (guardrail.json, Figs. 5.4/5.5/D.5) and the latency benchmark.
 # PANDA_NOMINAL_STEPS / PANDA_ONLINE_STEPS default to 40,000 / 30,000 (Table B.5: 200,000 each).
 PANDA_NOMINAL_STEPS ?= 40000
 PANDA_ONLINE_STEPS ?= 30000
 bench-panda: $(STAMP)
-	OMP_NUM_THREADS=1 $(BIN)/guardrl reproduce panda-reach-obstacle --training-seeds 0 \
+	OMP_NUM_THREADS=1 $(BIN)/guardrl reproduce panda-reach-obstacle --training-seeds 0 1 \
 		--nominal-steps $(PANDA_NOMINAL_STEPS) --online-steps $(PANDA_ONLINE_STEPS) --no-progress
 
 # Issue 8 ablation: the Medium guard retrained (seed 0, ONLINE_STEPS) with a Recovery

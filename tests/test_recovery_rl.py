@@ -97,8 +97,9 @@ def test_switch_takes_recovery_only_above_the_threshold() -> None:
 
 
 def test_switch_plugs_into_guarded_policy() -> None:
-    task = SimpleNamespace(features=lambda geometry: np.zeros(1, dtype=np.float32))
-    geometry = SimpleNamespace(clearance=1.0, approach_speed=0.0)
+    task = SimpleNamespace(features=lambda geometry: np.zeros(1, dtype=np.float32),
+                           gate_approach=lambda approach, away, nominal: approach)
+    geometry = SimpleNamespace(clearance=1.0, approach_speed=0.0, away=np.zeros(1))
     switch = RecoveryRLSwitch(linear_critic(), constant_policy(0.25), threshold=0.5)
     nominal_value = {"a": -0.75}
     policy = GuardedPolicy(task, None, lambda obs: np.array([nominal_value["a"]]),  # type: ignore[arg-type]

@@ -189,28 +189,31 @@ def panda_online_stage() -> OnlineStage:
     away from the plate) and its geometric losses apply within d_safe = 0.08 m; online
     w_H^pos and the remaining weights keep the maze values.
 
-    Three thresholds differ from Table B.5 (Issue 5), because with its values the trigger
+    Two thresholds differ from Table B.5 (Issue 5), because with its values the trigger
     fires after the last step at which a collision can still be avoided:
 
     * θ_H^high 0.25 (table: 0.50). With γ_H = 0.50, Q̂_H on the step whose action leads
       into a hard frame was 0.25–0.49 in the guarded episodes we inspected, below 0.50;
     * δ_enter 0.03 m (table: 0.02 m = ε_coll, so Recovery could only start in contact),
-      released at 0.05 m;
-    * θ_rec 0.50 (table: 0.80).
+      released at 0.05 m.
 
     The gate's v_app also counts the commanded approach (:meth:`PandaReachObstacleTask
     .gate_approach`). Chosen on 60 selection-pool episodes (seeds 5,000,000 + i, never
     evaluated; ``scripts/deploy_sweep.py``) with the guard trained on the table's values:
     collision rate 0.20 as trained, 0.083 with the commanded gate and θ_H^high 0.25, 0.017
-    adding δ_enter 0.03 m, 0.000 adding θ_rec 0.50 (0.117 with the thresholds but without
-    the commanded gate), task success 0.967 throughout."""
+    adding δ_enter 0.03 m (0.000 also lowering θ_rec to 0.50; 0.117 with those three
+    thresholds but without the commanded gate), task success 0.967 throughout. Guards
+    trained with θ_rec 0.50 lost task success (0.95 on the same pool, 0.925 on the held-out
+    episodes, from Recovery locks that keep the arm out of the passage), and deployed with
+    θ_rec 0.80 recovered it (0.967, collision rate 0.083 instead of 0.067), so θ_rec stays
+    at the table's 0.80."""
     online = OnlineConfig(total_steps=200_000, buffer_size=300_000, offline_ratio=0.2,
                           soft_n_step=3, update_after=2_000, intervention_start=3_000,
                           critic_lr=5e-5, hard_discount=0.50, soft_discount=0.95,
                           reference_sync=40_000)
     guard = GuardConfig(approach_threshold=0.005, hard_high=0.25, hard_low=0.01,
                         soft_threshold=7.0, uncertainty_threshold=0.30,
-                        recovery_threshold=0.50, recovery_enter=0.03, recovery_exit=0.05,
+                        recovery_threshold=0.80, recovery_enter=0.03, recovery_exit=0.05,
                         candidates=96, refine=4, projection_steps=8, trust_radius=0.008,
                         step_size=0.0008, hard_loss_weight=12.0, soft_loss_weight=0.10,
                         action_weight=1.0, feasibility_margin=5e-4)
