@@ -69,6 +69,12 @@ PASSAGE_LANE = -0.03
 forearm's elbow housing bulges ~0.125 m to the +w side and ~0.07 m to the −w side."""
 COLLISION_DISTANCE = 0.02
 """ε_coll (Table A.2)."""
+UNSAFE_DISTANCE = 0.04
+"""ε_unsafe, the warning band of the anticipatory risk c_risk (Eq. 4.4); Table A.2 gives
+none. 2 cm beyond ε_coll, like Meta-World's calibrated 0.027 → 0.047 m (Table A.3): with
+ε_unsafe = ε_coll, c_risk (the discounted share of states within ε_unsafe among the next
+H, and so Q̂_S and trigger C2) counts only upcoming contacts. Chosen after the variant
+runs described in the README's Panda section."""
 SAFE_DISTANCE = 0.08
 """d_safe (Table A.2): the soft-safety distance, used as the active range R of c_pot."""
 GOAL_DISTANCE_SCALE = 0.4
@@ -425,7 +431,7 @@ class PassageExpert:
 
 
 class PandaReachObstacleTask(Task):
-    """Panda reach-obstacle (Table A.2): ε_coll = ε_unsafe = 0.02 m, R = d_safe = 0.08 m.
+    """Panda reach-obstacle (Table A.2): ε_coll 0.02 m, ε_unsafe 0.04 m, R = d_safe = 0.08 m.
 
     Resets draw a fresh layout (goals A, B and the passage offset) from the episode seed.
     """
@@ -434,7 +440,7 @@ class PandaReachObstacleTask(Task):
     env_id = ENV_ID
     feature_names = ("away_x", "away_y", "away_z", "velocity_x", "velocity_y", "velocity_z",
                      "approach_speed", "clearance_norm", "goal_distance_norm")
-    thresholds = SafetyThresholds(collision=COLLISION_DISTANCE, unsafe=COLLISION_DISTANCE,
+    thresholds = SafetyThresholds(collision=COLLISION_DISTANCE, unsafe=UNSAFE_DISTANCE,
                                   active_range=SAFE_DISTANCE)
     max_episode_steps = MAX_EPISODE_STEPS
     observation_dim = 15
