@@ -108,8 +108,8 @@ bench-robustness-recovery-scale2: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/guardrl robustness pointmaze-medium --run-dir runs/pointmaze-medium-rscale2 \
 		--results-dir results/ablations/recovery_scale2 --no-progress
 
-# Panda variants (README), after bench-panda: the same pipeline with ε_unsafe = 0.04 m and
-# 0.08 m (= d_safe) in the soft labels (the preset keeps ε_unsafe = ε_coll), same nominal
+# Panda variants (README), after bench-panda: the same pipeline with ε_unsafe = 0.04 m (now
+# the preset's value) and 0.08 m (= d_safe) in the soft labels, same nominal
 # and seeds; then the preset and 0.04 m guards
 # trained on to 60,000 online steps (copies of the 30,000-step runs, resumed).
 bench-panda-variants: $(STAMP)
