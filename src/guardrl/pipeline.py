@@ -212,7 +212,14 @@ def run_train_nominal(stage: NominalStage) -> dict[str, Any]:
                      log_fn=CSVLogger(out / "metrics.csv"))
     save_nominal(out / "actor.pt", actor, stage.bc, task.name)
     write_run_record(out, stage)
-    summary: dict[str, Any] = {"checkpoint": str(out / "actor.pt"), **demo_stats,
+    return _finish_nominal(stage, out, demo_stats, clock)
+
+
+def _finish_nominal(stage: NominalStage, out: Path, stats: dict[str, Any],
+                    clock: Stopwatch) -> dict[str, Any]:
+    """The nominal's ``summary.json``: checkpoint, training stats and time, and its
+    evaluation on held-out episodes when ``stage.eval_episodes`` > 0."""
+    summary: dict[str, Any] = {"checkpoint": str(out / "actor.pt"), **stats,
                                "train_seconds": round(clock.seconds, 2)}
     if stage.eval_episodes > 0:
         summary["eval"] = evaluate_nominal(stage.task, out / "actor.pt", stage.eval_episodes,
@@ -238,14 +245,7 @@ def run_train_sac_her(stage: NominalStage) -> dict[str, Any]:
     model, stats = train_sac_her(make_goal_env, stage.sac_her, out, progress=stage.progress,
                                  log_fn=CSVLogger(out / "metrics.csv"))
     save_sac_her(out / "actor.pt", model, stage.sac_her, task.name)
-    summary: dict[str, Any] = {"checkpoint": str(out / "actor.pt"), **stats,
-                               "train_seconds": round(clock.seconds, 2)}
-    if stage.eval_episodes > 0:
-        summary["eval"] = evaluate_nominal(stage.task, out / "actor.pt", stage.eval_episodes,
-                                           stage.results_dir, stage.progress,
-                                           train_seconds=clock.seconds)
-    atomic_write_json(out / "summary.json", summary)
-    return summary
+    return _finish_nominal(stage, out, stats, clock)
 
 
 def evaluate_nominal(task_name: str, checkpoint: Path, episodes: int,
