@@ -127,8 +127,9 @@ def pointmaze_online_stage(task_name: str) -> OnlineStage:
       box (as on Meta-World): with 1, a residual on a nominal pushing into a wall at full
       thrust can at best cancel it, never reverse it;
     * δ_enter :data:`POINTMAZE_RECOVERY_ENTER` = 0.35 (exit 0.45) instead of 0.25 / 0.35:
-      at the ~3.3 m/s a full-thrust approach reaches, braking needs about 0.2 m, more than
-      the 0.13 m between δ_enter 0.25 and ε_coll 0.12.
+      under the seeker most hard frames fell while Recovery was already acting. A mass
+      arriving at full thrust could not be stopped within the 0.13 m between δ_enter 0.25
+      and ε_coll 0.12.
 
     Chosen on 20 selection-pool episodes (seeds 5,000,000 + i, never evaluated) with a
     collision-seeking nominal in front of the Medium guard: hard-frame ratio 0.81 as in the
