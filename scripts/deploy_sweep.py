@@ -12,7 +12,9 @@ values without looking at evaluation episodes, e.g. (the PointMaze Recovery valu
 An override is ``{"guard": {GuardConfig field: value}, "recovery": {...}}`` as in
 ``guardrl.pipeline.load_guard``; ``{}`` deploys the guard as trained. ``--motion-gate``
 feeds the gate the motion-derived v_app alone (``Task.gate_approach`` of the base class),
-e.g. to compare the Panda adapter's commanded-approach gate with it.
+e.g. to compare the Panda adapter's commanded-approach gate with it. ``--unguarded`` runs
+the proposer alone (no guard), and ``--seed-base`` moves the episode seeds, e.g. to
+``guardrl.evaluate.EVAL_SEED_BASE`` to compare how hard the pool is with the held-out set.
 """
 
 from __future__ import annotations
@@ -45,6 +47,9 @@ def main() -> None:
     parser.add_argument("--training-seed", type=int, default=0)
     parser.add_argument("--motion-gate", action="store_true",
                         help="gate on the motion-derived v_app only")
+    parser.add_argument("--unguarded", action="store_true", help="run the proposer alone")
+    parser.add_argument("--seed-base", type=int, default=SELECTION_SEED_BASE,
+                        help="first episode seed (default: the selection pool)")
     args = parser.parse_args()
     task = make_task(args.task)
     if args.motion_gate:
@@ -52,7 +57,7 @@ def main() -> None:
     env = task.make_env()
     low, high = box_bounds(env)
     nominal = load_run_nominal(task, args.run_dir)(env)
-    seeds = [SELECTION_SEED_BASE + i for i in range(args.episodes)]
+    seeds = [args.seed_base + i for i in range(args.episodes)]
     for spec in args.overrides:
         guard = load_guard(task.name, online_dir(args.run_dir, args.training_seed),
                            args.run_dir / "critic" / "critic.pt", "guardrail", low, high,
@@ -62,11 +67,12 @@ def main() -> None:
             if name not in ("clean", "seeker"):
                 parser.error(f"nominals are clean and seeker, got {name!r}")
             proposer = nominal if name == "clean" else CollisionSeeker(task, env, low, high)
-            policy = GuardedPolicy(task, env, proposer, guard)
+            policy = proposer if args.unguarded else GuardedPolicy(task, env, proposer, guard)
             summary = summarize([run_episode(task, env, policy, s) for s in seeds])
             out[name] = {k: round(summary[k], 4) for k in METRICS}
         print(json.dumps({"run": str(args.run_dir), "override": json.loads(spec),  # noqa: T201
-                          "motion_gate": args.motion_gate, **out}),
+                          "motion_gate": args.motion_gate, "unguarded": args.unguarded,
+                          "seed_base": args.seed_base, **out}),
               flush=True)
     env.close()
 

@@ -1,0 +1,97 @@
+"""Trace the decisions that lead into each guarded episode's first hard frame.
+
+For every episode with a collision, prints the nearest link or body part when the task
+exposes one (Panda: the PyBullet link index) and the guard's last ``--steps`` decisions
+before the hard frame: step, tier, clearance, Q̂_H(a_nom), Q̂_H of the executed action, the
+gate's v_app and the nominal / executed actions. A summary counts the tiers of the actions
+that led into hard frames. Seeds default to the selection pool (5,000,000 + i)::
+
+    python scripts/trace_collisions.py panda-reach-obstacle runs/panda-reach-obstacle 40 \\
+        --seed-base 900000000 --motion-gate
+
+``--motion-gate`` feeds the gate the motion-derived v_app alone, as before the Panda
+adapter's commanded-approach gate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import functools
+import json
+from pathlib import Path
+
+import numpy as np
+
+from guardrl.evaluate import propose
+from guardrl.nominal.bc import box_bounds
+from guardrl.nominal.load import load_run_nominal
+from guardrl.pipeline import load_guard, online_dir
+from guardrl.tasks import make_task
+from guardrl.tasks.base import Task
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("task")
+    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("episodes", type=int)
+    parser.add_argument("--seed-base", type=int, default=5_000_000)
+    parser.add_argument("--training-seed", type=int, default=0)
+    parser.add_argument("--steps", type=int, default=6, help="decisions shown per episode")
+    parser.add_argument("--motion-gate", action="store_true",
+                        help="gate on the motion-derived v_app only")
+    args = parser.parse_args()
+    task = make_task(args.task)
+    if args.motion_gate:
+        task.gate_approach = functools.partial(Task.gate_approach, task)  # type: ignore[method-assign]
+    env = task.make_env()
+    low, high = box_bounds(env)
+    nominal = load_run_nominal(task, args.run_dir)(env)
+    guard = load_guard(task.name, online_dir(args.run_dir, args.training_seed),
+                       args.run_dir / "critic" / "critic.pt", "guardrail", low, high)
+    from guardrl.tasks.panda import PandaReachObstacleTask
+
+    sim = task.sim if isinstance(task, PandaReachObstacleTask) else None
+    into: collections.Counter[str] = collections.Counter()
+    collided = 0
+    for seed in range(args.seed_base, args.seed_base + args.episodes):
+        obs, _ = task.reset(env, seed)
+        guard.reset()
+        geometry = task.geometry(env, obs)
+        history: list[dict[str, object]] = []
+        first = True
+        for t in range(task.max_episode_steps):
+            proposal = propose(nominal, obs, geometry)
+            approach = task.gate_approach(geometry.approach_speed, geometry.away, proposal)
+            action, d = guard.decide(task.features(geometry), proposal, geometry.clearance,
+                                     approach)
+            history.append({"step": t, "tier": d.tier.label,
+                            "clearance": round(geometry.clearance, 4),
+                            "q_h_nominal": round(float(d.hard_risk_before), 3),
+                            "q_h_executed": round(float(d.hard_risk_after), 3),
+                            "v_app": round(float(approach), 4),
+                            "nominal": np.round(proposal, 4).tolist(),
+                            "executed": np.round(action, 4).tolist()})
+            obs, _, terminated, truncated, _ = env.step(action)
+            geometry = task.geometry(env, obs, action)
+            if task.hard(geometry):
+                into[d.tier.label] += 1
+                if first:
+                    first = False
+                    collided += 1
+                    link = None
+                    if sim is not None:
+                        points = sim(env).closest_points()
+                        link = min(points, key=lambda p: p[2])[0] if points else None
+                    print(json.dumps({"seed": seed, "link": link,  # noqa: T201
+                                      "decisions": history[-args.steps:]}))
+            if terminated or truncated:
+                break
+    print(json.dumps({"episodes": args.episodes, "with_collision": collided,  # noqa: T201
+                      "tier_into_hard_frames": dict(into)}))
+    env.close()
+
+
+if __name__ == "__main__":
+    main()
