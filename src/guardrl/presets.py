@@ -194,7 +194,8 @@ def panda_online_stage() -> OnlineStage:
     fires after the last step at which a collision can still be avoided:
 
     * θ_H^high 0.15 (table: 0.50). With γ_H = 0.50, Q̂_H on the step whose action leads
-      into a hard frame was 0.19–0.49 in the guarded episodes we inspected, below 0.50;
+      into a hard frame was 0.22–0.49 in the guarded episodes we traced
+      (``scripts/trace_collisions.py``), below 0.50;
     * δ_enter 0.03 m (table: 0.02 m = ε_coll, so Recovery could only start in contact),
       released at 0.05 m.
 
@@ -209,7 +210,7 @@ def panda_online_stage() -> OnlineStage:
     θ_rec 0.80 recovered it (0.967, collision rate 0.083 instead of 0.067), so θ_rec stays
     at the table's 0.80. A guard trained with θ_H^high 0.25 (and θ_rec 0.80) still let
     collisions through (0.067 on the pool, 0.135 held out): right after a correction the
-    nominal's Q̂_H read 0.19–0.25 and passed; deployed with θ_H^high 0.15 (or 0.10) it had
+    nominal's Q̂_H read 0.22–0.25 and passed; deployed with θ_H^high 0.15 (or 0.10) it had
     none on the pool at the same success, hence 0.15."""
     online = OnlineConfig(total_steps=200_000, buffer_size=300_000, offline_ratio=0.2,
                           soft_n_step=3, update_after=2_000, intervention_start=3_000,
