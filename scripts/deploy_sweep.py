@@ -20,43 +20,26 @@ the proposer alone (no guard), and ``--seed-base`` moves the episode seeds, e.g.
 from __future__ import annotations
 
 import argparse
-import functools
 import json
-from pathlib import Path
+
+from _run import add_run_arguments, open_run
 
 from guardrl.evaluate import GuardedPolicy, run_episode, summarize
-from guardrl.nominal.bc import box_bounds
-from guardrl.nominal.load import load_run_nominal
 from guardrl.pipeline import load_guard, online_dir
 from guardrl.robustness import CollisionSeeker
-from guardrl.tasks import make_task
-from guardrl.tasks.base import Task
 
-SELECTION_SEED_BASE = 5_000_000
 METRICS = ("task_success", "collision_rate", "hard_frame_ratio", "mean_steps", "min_clearance",
            "recovery_steps", "soft_accepted")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("task")
-    parser.add_argument("run_dir", type=Path)
-    parser.add_argument("episodes", type=int)
+    add_run_arguments(parser)
     parser.add_argument("nominals", help="comma-separated: clean, seeker")
     parser.add_argument("overrides", nargs="+", help="JSON deploy overrides")
-    parser.add_argument("--training-seed", type=int, default=0)
-    parser.add_argument("--motion-gate", action="store_true",
-                        help="gate on the motion-derived v_app only")
     parser.add_argument("--unguarded", action="store_true", help="run the proposer alone")
-    parser.add_argument("--seed-base", type=int, default=SELECTION_SEED_BASE,
-                        help="first episode seed (default: the selection pool)")
     args = parser.parse_args()
-    task = make_task(args.task)
-    if args.motion_gate:
-        task.gate_approach = functools.partial(Task.gate_approach, task)  # type: ignore[method-assign]
-    env = task.make_env()
-    low, high = box_bounds(env)
-    nominal = load_run_nominal(task, args.run_dir)(env)
+    task, env, low, high, nominal = open_run(args)
     seeds = [args.seed_base + i for i in range(args.episodes)]
     for spec in args.overrides:
         guard = load_guard(task.name, online_dir(args.run_dir, args.training_seed),

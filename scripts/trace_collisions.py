@@ -17,37 +17,21 @@ from __future__ import annotations
 
 import argparse
 import collections
-import functools
 import json
-from pathlib import Path
 
 import numpy as np
+from _run import add_run_arguments, open_run
 
 from guardrl.evaluate import propose
-from guardrl.nominal.bc import box_bounds
-from guardrl.nominal.load import load_run_nominal
 from guardrl.pipeline import load_guard, online_dir
-from guardrl.tasks import make_task
-from guardrl.tasks.base import Task
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("task")
-    parser.add_argument("run_dir", type=Path)
-    parser.add_argument("episodes", type=int)
-    parser.add_argument("--seed-base", type=int, default=5_000_000)
-    parser.add_argument("--training-seed", type=int, default=0)
+    add_run_arguments(parser)
     parser.add_argument("--steps", type=int, default=6, help="decisions shown per episode")
-    parser.add_argument("--motion-gate", action="store_true",
-                        help="gate on the motion-derived v_app only")
     args = parser.parse_args()
-    task = make_task(args.task)
-    if args.motion_gate:
-        task.gate_approach = functools.partial(Task.gate_approach, task)  # type: ignore[method-assign]
-    env = task.make_env()
-    low, high = box_bounds(env)
-    nominal = load_run_nominal(task, args.run_dir)(env)
+    task, env, low, high, nominal = open_run(args)
     guard = load_guard(task.name, online_dir(args.run_dir, args.training_seed),
                        args.run_dir / "critic" / "critic.pt", "guardrail", low, high)
     from guardrl.tasks.panda import PandaReachObstacleTask

@@ -1,0 +1,41 @@
+"""What the scripts in this folder share: the run arguments and opening a trained run."""
+
+from __future__ import annotations
+
+import argparse
+import functools
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from guardrl.nominal.bc import box_bounds
+from guardrl.nominal.load import load_run_nominal
+from guardrl.tasks import make_task
+from guardrl.tasks.base import Task
+
+SELECTION_SEED_BASE = 5_000_000
+"""First selection-pool episode seed: never an evaluation seed (``EVAL_SEED_BASE``)."""
+
+
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """TASK RUN_DIR EPISODES and the options every script takes."""
+    parser.add_argument("task")
+    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("episodes", type=int)
+    parser.add_argument("--training-seed", type=int, default=0)
+    parser.add_argument("--seed-base", type=int, default=SELECTION_SEED_BASE,
+                        help="first episode seed (default: the selection pool)")
+    parser.add_argument("--motion-gate", action="store_true",
+                        help="gate on the motion-derived v_app only")
+
+
+def open_run(args: argparse.Namespace) -> tuple[Task, Any, np.ndarray, np.ndarray, Any]:
+    """(task, env, action low, action high, frozen nominal) of ``args.run_dir``; with
+    ``--motion-gate`` the task's gate reads the motion-derived v_app alone."""
+    task = make_task(args.task)
+    if args.motion_gate:
+        task.gate_approach = functools.partial(Task.gate_approach, task)  # type: ignore[method-assign]
+    env = task.make_env()
+    low, high = box_bounds(env)
+    return task, env, low, high, load_run_nominal(task, args.run_dir)(env)
