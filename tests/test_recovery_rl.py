@@ -202,7 +202,7 @@ def test_tiny_pointmaze_run_loads_and_resumes(tmp_path: Path,
     try:
         expert = task.expert(env)
         offline = offline_transitions(episodes, _expert_nominal_actions(expert, episodes),
-                                      OnlineConfig())
+                                      OnlineConfig(), task)
         config = RecoveryRLConfig(total_steps=300, pretrain_steps=20, batch_size=32,
                                   update_after=50, hidden_dim=32, buffer_size=10_000,
                                   checkpoint_every=100)

@@ -143,15 +143,13 @@ class NominalFn:
 
 
 def offline_transitions(episodes: list[EpisodeRecord], nominal_actions: list[np.ndarray],
-                        config: OnlineConfig, task: Task | None = None) -> dict[str, np.ndarray]:
-    """Offline dataset episodes as replay transitions (with a_nom at every state). With
-    ``task``, ``approach`` is the gate's signal for a_nom (:meth:`Task.gate_approach`),
-    else the recorded motion-derived v_app."""
+                        config: OnlineConfig, task: Task) -> dict[str, np.ndarray]:
+    """Offline dataset episodes as replay transitions (with a_nom at every state);
+    ``approach`` is the gate's signal for a_nom (:meth:`Task.gate_approach`)."""
     parts = []
     for episode, nominal in zip(episodes, nominal_actions, strict=True):
         s = episode.safety
-        approach = s["approach_speed"] if task is None else \
-            task.gate_approach(s["approach_speed"], s["away"], nominal)
+        approach = task.gate_approach(s["approach_speed"], s["away"], nominal)
         states = {"features": s["features"], "nominal": nominal, "clearance": s["clearance"],
                   "approach": approach, "away": s["away"], "hard": s["hard"],
                   "soft": s["soft"]}

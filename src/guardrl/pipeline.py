@@ -1012,7 +1012,7 @@ def run_train_recovery_rl(stage: RecoveryRLStage) -> dict[str, Any]:
         from guardrl.online import offline_transitions
 
         offline = offline_transitions(episodes, nominal_actions(nominal, episodes),
-                                      OnlineConfig())
+                                      OnlineConfig(), task)
         write_run_record(out, stage)
         return train_recovery_rl(task, nominal, offline,
                                  LabelConfig(**meta["metadata"]["labels"]),
