@@ -2,7 +2,8 @@
 
 For every episode with a collision, prints the nearest link or body part when the task
 exposes one (Panda: the PyBullet link index) and the guard's last ``--steps`` decisions
-before the hard frame: step, tier, clearance, Q̂_H(a_nom), Q̂_H of the executed action, the
+before the hard frame: step, tier, clearance, Q̂_H(a_nom), Q̂_H of the executed action,
+the reference critic's Q̂_H(a_nom) (Recovery's test), the
 gate's v_app and the nominal / executed actions. A summary counts the tiers of the actions
 that led into hard frames. Seeds default to the selection pool (5,000,000 + i)::
 
@@ -48,12 +49,15 @@ def main() -> None:
         for t in range(task.max_episode_steps):
             proposal = propose(nominal, obs, geometry)
             approach = task.gate_approach(geometry.approach_speed, geometry.away, proposal)
-            action, d = guard.decide(task.features(geometry), proposal, geometry.clearance,
-                                     approach)
+            phi = task.features(geometry)
+            action, d = guard.decide(phi, proposal, geometry.clearance, approach)
+            q_ref = guard.reference.evaluate_pairs(  # Recovery's test (Eq. 4.13)
+                np.asarray(phi, np.float32)[None], np.asarray(proposal, np.float32)[None])[0][0]
             history.append({"step": t, "tier": d.tier.label,
                             "clearance": round(geometry.clearance, 4),
                             "q_h_nominal": round(float(d.hard_risk_before), 3),
                             "q_h_executed": round(float(d.hard_risk_after), 3),
+                            "q_h_reference": round(float(q_ref), 3),
                             "v_app": round(float(approach), 4),
                             "nominal": np.round(proposal, 4).tolist(),
                             "executed": np.round(action, 4).tolist()})

@@ -190,14 +190,16 @@ def panda_online_stage() -> OnlineStage:
     away from the plate) and its geometric losses apply within d_safe = 0.08 m; online
     w_H^pos and the remaining weights keep the maze values.
 
-    Two thresholds differ from Table B.5 (Issue 5), because with its values the trigger
-    fires after the last step at which a collision can still be avoided:
+    Three thresholds differ from Table B.5 (Issue 5), because with its values the triggers
+    fire after the last step at which a collision can still be avoided:
 
     * θ_H^high 0.15 (table: 0.50). With γ_H = 0.50, Q̂_H on the step whose action leads
       into a hard frame was 0.22–0.49 in the guarded episodes we traced
       (``scripts/trace_collisions.py``), below 0.50;
     * δ_enter 0.03 m (table: 0.02 m = ε_coll, so Recovery could only start in contact),
       released at 0.05 m.
+    * θ_rec 0.60 (table: 0.80): inside δ_enter the reference critic's Q̂_H(a_nom) read
+      0.69–0.80 one step before the hard frame and 0.50–0.65 the step before that.
 
     The gate's v_app also counts the commanded approach (:meth:`PandaReachObstacleTask
     .gate_approach`). Chosen on 60 selection-pool episodes (seeds 5,000,000 + i, never
@@ -207,18 +209,26 @@ def panda_online_stage() -> OnlineStage:
     thresholds but without the commanded gate), task success 0.967 throughout. Guards
     trained with θ_rec 0.50 lost task success (0.95 on the same pool, 0.925 on the held-out
     episodes, from Recovery locks that keep the arm out of the passage), and deployed with
-    θ_rec 0.80 recovered it (0.967, collision rate 0.083 instead of 0.067), so θ_rec stays
-    at the table's 0.80. A guard trained with θ_H^high 0.25 (and θ_rec 0.80) still let
+    θ_rec 0.80 recovered it (0.967, collision rate 0.083 instead of 0.067), so θ_rec stayed
+    at the table's 0.80 then. A guard trained with θ_H^high 0.25 (and θ_rec 0.80) still let
     collisions through (0.067 on the pool, 0.135 held out): right after a correction the
     nominal's Q̂_H read 0.22–0.25 and passed; deployed with θ_H^high 0.15 (or 0.10) it had
-    none on the pool at the same success, hence 0.15."""
+    none on the pool at the same success, hence 0.15.
+
+    θ_rec was chosen later, on 300 selection-pool episodes per training seed with the guards
+    trained at 0.80 (ε_unsafe 0.04 m). Their remaining collisions (4 of 300 on each seed;
+    7 of the 8 the hand, link 8) all came after accepted soft corrections whose Q̂_H stayed
+    above 0.5, while the reference critic read just under 0.80 (the values
+    above, ``scripts/trace_collisions.py``). Deployed with θ_rec 0.70 / 0.60 / 0.50 the
+    collision rate went 0.013 → 0.000–0.003 / 0.000 / 0.000, at task success 0.95 / 0.95 /
+    0.947 (0.95 as trained; ``scripts/deploy_sweep.py``)."""
     online = OnlineConfig(total_steps=200_000, buffer_size=300_000, offline_ratio=0.2,
                           soft_n_step=3, update_after=2_000, intervention_start=3_000,
                           critic_lr=5e-5, hard_discount=0.50, soft_discount=0.95,
                           reference_sync=40_000)
     guard = GuardConfig(approach_threshold=0.005, hard_high=0.15, hard_low=0.01,
                         soft_threshold=7.0, uncertainty_threshold=0.30,
-                        recovery_threshold=0.80, recovery_enter=0.03, recovery_exit=0.05,
+                        recovery_threshold=0.60, recovery_enter=0.03, recovery_exit=0.05,
                         candidates=96, refine=4, projection_steps=8, trust_radius=0.008,
                         step_size=0.0008, hard_loss_weight=12.0, soft_loss_weight=0.10,
                         action_weight=1.0, feasibility_margin=5e-4)
