@@ -210,20 +210,22 @@ def test_same_guard_gives_the_same_bytes(tmp_path: Path) -> None:
 def test_load_imports_no_training_code(exported: Path) -> None:
     """What "no training code" means here: after ``guardrl.load`` and a decision, none of
     guardrl's training, data or pipeline modules (nor SB3, Minari, tyro) is imported, and
-    no loaded guardrl module holds a torch optimiser."""
+    no loaded guardrl module holds a torch optimiser; torch itself is not imported (the
+    bundle is numpy arrays, and importing torch costs a second of cold start)."""
     script = f"""
 import json, sys
 import numpy as np
 import guardrl
 guard = guardrl.load({str(exported)!r})
 action, decision = guard.decide(np.zeros(7, np.float32), np.zeros(2, np.float32), 0.1, 0.5)
+torch_loaded = "torch" in sys.modules
 import torch
 optimisers = [f"{{name}}.{{key}}" for name, mod in list(sys.modules.items())
               if name.startswith("guardrl") for key, value in vars(mod).items()
               if value is torch.optim or (isinstance(value, type)
                                           and issubclass(value, torch.optim.Optimizer))]
 print(json.dumps({{"modules": sorted(sys.modules), "optimisers": optimisers,
-                   "tier": decision.tier.label}}))
+                   "torch_loaded": torch_loaded, "tier": decision.tier.label}}))
 """
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                          check=True, timeout=120)
@@ -238,6 +240,7 @@ print(json.dumps({{"modules": sorted(sys.modules), "optimisers": optimisers,
     assert not leaked, leaked
     assert {"guardrl.bundle", "guardrl.guard"} <= modules
     assert result["optimisers"] == []
+    assert result["torch_loaded"] is False
     assert result["tier"] in {t.label for t in Tier}
 
 

@@ -56,15 +56,17 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 from scipy.special import expit
-from torch import nn
 
 from guardrl._kernels import forward_rows, soft_correct_rows
 from guardrl.errors import ConfigError, InvalidInputError
 from guardrl.io import check_finite
+
+if TYPE_CHECKING:  # torch is imported only to read weights from modules (cold-start cost)
+    from torch import nn
 
 __all__ = [
     "BOX_TOLERANCE",
@@ -498,6 +500,8 @@ def sample_trust_region(
 
 def _linear_stack(net: object, what: str) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Weights (out, in) and biases of an ``nn.Sequential`` of Linear/ReLU (Linear last)."""
+    from torch import nn
+
     if not isinstance(net, nn.Sequential):
         raise InvalidInputError(f"{what}: expected an nn.Sequential, got {type(net).__name__}")
     modules = list(net)
@@ -1095,6 +1099,8 @@ class NumpyRecovery:
 
 
 def _actor_net(actor: nn.Module) -> nn.Module:
+    from torch import nn
+
     net = getattr(actor, "net", None)
     if not isinstance(net, nn.Module):
         raise InvalidInputError(

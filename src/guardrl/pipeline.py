@@ -868,11 +868,22 @@ ONLINE_STEPS_PER_SECOND = 100.0
 steps in 224–337 s per seed, results/pointmaze-*/reproduce.json)."""
 
 
+SAC_HER_STEPS_PER_SECOND = 44.0
+"""SAC + HER nominal training throughput on the reference machine (Panda: 40,000 steps in
+911 s, results/panda-reach-obstacle/nominal.json)."""
+
+
 def expected_seconds(stage: ReproduceStage) -> float:
     """A rough wall-time estimate from throughputs measured on the reference machine."""
+    from guardrl import presets
+
     online = len(stage.training_seeds) * stage.online_steps / ONLINE_STEPS_PER_SECOND
     evaluation = 4 * len(stage.training_seeds) * stage.episodes * 0.15
-    return 40 + 40 + 450 + online + evaluation
+    nominal = presets.nominal_stage(stage.task)
+    training = 0.0  # an RL-trained nominal dominates the offline stages
+    if nominal.kind == "sac_her":
+        training = (stage.nominal_steps or nominal.sac_her.total_steps) / SAC_HER_STEPS_PER_SECOND
+    return 40 + 40 + 450 + training + online + evaluation
 
 
 def run_reproduce(stage: ReproduceStage, say: Any = None) -> dict[str, Any]:
