@@ -221,7 +221,8 @@ def panda_online_stage() -> OnlineStage:
     above 0.5, while the reference critic read just under 0.80 (the values
     above, ``scripts/trace_collisions.py``). Deployed with θ_rec 0.70 / 0.60 / 0.50 the
     collision rate went 0.013 → 0.000–0.003 / 0.000 / 0.000, at task success 0.95 / 0.95 /
-    0.947 (0.95 as trained; ``scripts/deploy_sweep.py``)."""
+    0.947 (0.95 as trained; ``scripts/deploy_sweep.py``). A seed-0 guard trained with 0.60
+    on the same dataset and critic had none on that pool either, at task success 0.953."""
     online = OnlineConfig(total_steps=200_000, buffer_size=300_000, offline_ratio=0.2,
                           soft_n_step=3, update_after=2_000, intervention_start=3_000,
                           critic_lr=5e-5, hard_discount=0.50, soft_discount=0.95,
