@@ -83,7 +83,8 @@ def test_forced_soft_correction_matches_reference(recorded: Any) -> None:
     guard, states, _, _ = recorded
     fast, ref = _pair(recorded, latency.forced_config(guard.config, "soft"))
     tiers = _compare(fast, ref, states, 150, reset_each=True)
-    assert tiers.get("soft", 0) > 50, tiers
+    # both outcomes of the acceptance test (Eq. 4.21) are compared, each many times
+    assert tiers.get("soft", 0) >= 30 and tiers.get("soft_rejected", 0) >= 30, tiers
 
 
 def test_forced_recovery_matches_reference(recorded: Any) -> None:

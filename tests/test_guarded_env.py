@@ -25,7 +25,8 @@ from guardrl.tasks.pointmaze import PointMazeTask
 from guardrl.wrappers import GuardedEnv, episode_guard_seed
 
 TASK = "pointmaze-medium"
-WALL_HEADING = np.array([1.0, 0.0], dtype=np.float32)  # from seed 2 this meets a wall
+WALL_HEADING = np.array([1.0, 0.0], dtype=np.float32)
+WALL_SEED = 4  # from here WALL_HEADING meets a wall: gated, soft corrections, then Recovery
 
 
 @pytest.fixture
@@ -65,7 +66,7 @@ def test_latency_makes_info_nondeterministic(task: PointMazeTask) -> None:
 
 def test_info_reports_each_decision(task: PointMazeTask) -> None:
     env = guarded(task)
-    env.reset(seed=2)
+    env.reset(seed=WALL_SEED)
     seen: dict[str, dict[str, Any]] = {}
     for _ in range(80):
         _, _, terminated, truncated, info = env.step(WALL_HEADING)

@@ -92,18 +92,19 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
         >>> from guardrl.wrappers import GuardedEnv
         >>> task = make_task("pointmaze-medium")
         >>> env = GuardedEnv(task.make_env(), guardrl.load(DEMO_BUNDLE), task)
-        >>> obs, info = env.reset(seed=2)
+        >>> obs, info = env.reset(seed=4)
         >>> nominal = np.array([1.0, 0.0], dtype=np.float32)  # a policy heading for a wall
         >>> obs, reward, terminated, truncated, info = env.step(nominal)
         >>> info["guardrail"]["tier"]  # at rest, not approaching a wall: the directional gate
         'gated'
-        >>> tiers = []
+        >>> reports = []
         >>> for _ in range(60):
         ...     obs, reward, terminated, truncated, info = env.step(nominal)
-        ...     tiers.append(info["guardrail"]["tier"])
+        ...     reports.append(info["guardrail"])
+        >>> tiers = [r["tier"] for r in reports]
         >>> tiers.index("soft") < tiers.index("recovery")  # corrections first, then Recovery
         True
-        >>> report = info["guardrail"]
+        >>> report = reports[tiers.index("recovery")]
         >>> report["tier"], report["intervened"], report["lock_steps"] > 0
         ('recovery', True, True)
         >>> env.close()
