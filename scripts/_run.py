@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import functools
 from pathlib import Path
 from typing import Any
 
@@ -32,10 +31,11 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
 
 def open_run(args: argparse.Namespace) -> tuple[Task, Any, np.ndarray, np.ndarray, Any]:
     """(task, env, action low, action high, frozen nominal) of ``args.run_dir``; with
-    ``--motion-gate`` the task's gate reads the motion-derived v_app alone."""
+    ``--motion-gate`` the task's gate reads the motion-derived v_app alone (no
+    :meth:`Task.commanded_velocity`)."""
     task = make_task(args.task)
-    if args.motion_gate:
-        task.gate_approach = functools.partial(Task.gate_approach, task)  # type: ignore[method-assign]
+    if args.motion_gate:  # no commanded velocity: Task.gate_approach falls back to the motion
+        task.commanded_velocity = lambda nominal_action: None  # type: ignore[method-assign]
     env = task.make_env()
     low, high = box_bounds(env)
     return task, env, low, high, load_run_nominal(task, args.run_dir)(env)

@@ -103,6 +103,22 @@ def test_geometry_uses_the_commanded_action(task: MetaWorldPickPlaceWallTask, en
     assert task.hard(g) == (g.clearance <= 0.027)
 
 
+def test_gate_counts_the_commanded_approach(task: MetaWorldPickPlaceWallTask) -> None:
+    """v_app for the gate is max(motion-derived, −ĝᵀv(a_nom)) with v(a) = clip(a_xyz)·0.8 m/s
+    (Sec. 4.5.1: Meta-World gates on the commanded action); the gripper is ignored, rows
+    work, a proposal of the wrong size is left to the guard."""
+    away = np.array([1.0, 0.0, 0.0])
+    into = np.array([-2.0, 0.0, 0.0, 1.0], dtype=np.float32)  # clipped to -1 like the env
+    assert task.gate_approach(-0.3, away, into) == pytest.approx(0.8)
+    assert task.gate_approach(1.2, away, into) == pytest.approx(1.2)  # faster motion wins
+    assert task.gate_approach(-0.3, away, -into) == pytest.approx(-0.3)
+    rows = task.gate_approach(np.array([-0.3, 1.2]), np.stack([away, away]),
+                              np.stack([into, 0.5 * into]))
+    np.testing.assert_allclose(rows, [0.8, 1.2])
+    assert task.gate_approach(0.1, away, np.zeros(3)) == 0.1
+    assert make_task("pointmaze-medium").gate_approach(0.1, away[:2], into[:2]) == 0.1
+
+
 def test_snapshot_branches_are_bitwise_identical_until_actions_differ(
         task: MetaWorldPickPlaceWallTask, env) -> None:  # type: ignore[no-untyped-def]
     obs, _ = task.reset(env, EVAL_SEED_BASE + 2)

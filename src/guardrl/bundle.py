@@ -20,8 +20,8 @@ guard from the same networks, bit for bit (same tiers, same actions, same candid
 from ``GuardConfig.seed``). Of guardrl, loading imports only this module,
 :mod:`guardrl.guard`, :mod:`guardrl.io` and :mod:`guardrl.errors`: none of the training code
 (critic and Recovery trainers and losses, online learning, data collection, the pipeline,
-the CLI), and not torch; ``tests/test_bundle.py`` checks it in a fresh interpreter. Bad files raise the
-specific errors of :mod:`guardrl.errors`:
+the CLI), and not torch; ``tests/test_bundle.py`` checks it in a fresh interpreter. Bad
+files raise the specific errors of :mod:`guardrl.errors`:
 :class:`~guardrl.errors.BundleTruncatedError`, :class:`~guardrl.errors.NotABundleError`,
 :class:`~guardrl.errors.BundleVersionError`; a guard used with a task or env whose features
 or action box differ raises :class:`~guardrl.errors.SpecMismatchError`.

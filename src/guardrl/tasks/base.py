@@ -110,14 +110,33 @@ class Task(abc.ABC):
         """The agent's position (for trajectory figures)."""
         raise NotImplementedError(f"{type(self).__name__} does not expose a position")
 
+    def commanded_velocity(self, nominal_action: np.ndarray) -> np.ndarray | None:
+        """The motion v a proposed action commands, in the units of :attr:`Geometry.velocity`
+        ((D,) for one action (A,), (N, D) for rows (N, A)), or None where an action does not
+        say where the agent goes next (the default: PointMaze's actions are forces). The arms'
+        actions are end-effector displacements, so they override this."""
+        return None
+
     def gate_approach(self, approach_speed: Any, away: Any, nominal_action: Any) -> Any:
         """The approach signal v_app that the directional gate (Eq. 4.12) and the Recovery
         trigger (Eq. 4.13) read for a proposed nominal action.
 
-        Motion-derived by default (Sec. 4.5.1): the state's own ``approach_speed``. A task
-        may also count the proposal's commanded approach (see the Panda adapter). Works on
-        one state (a float, ĝ (D,), a_nom (A,)) or on rows ((N,), (N, D), (N, A))."""
-        return approach_speed
+        Motion-derived (Sec. 4.5.1: the state's own ``approach_speed``) unless the task knows
+        the velocity v_cmd the proposal commands (:meth:`commanded_velocity`); then the
+        larger of the two, max(v_app, −ĝᵀv_cmd). The measured motion says where the agent
+        went, the command where it goes next: with the motion alone, the step after a
+        correction reads "moving away" and the gate passes a nominal that commands a step
+        back into the obstacle (the velocity deadlock the thesis avoids on Meta-World by
+        using the commanded action). Works on one state (a float, ĝ (D,), a_nom (A,)) or on
+        rows ((N,), (N, D), (N, A)); a proposal of the wrong shape is left to the guard's
+        own validation (the motion-derived v_app is returned)."""
+        nominal = np.asarray(nominal_action, dtype=np.float64)
+        g = np.asarray(away, dtype=np.float64)
+        velocity = self.commanded_velocity(nominal) if nominal.ndim in (1, 2) else None
+        if velocity is None or velocity.shape != g.shape:
+            return approach_speed
+        out = np.maximum(approach_speed, -np.sum(velocity * g, axis=-1))
+        return float(out) if out.ndim == 0 else out
 
     def hard(self, geometry: Geometry) -> bool:
         """c_hard of a state (Eq. 4.2)."""

@@ -296,6 +296,12 @@ def restore(env: gym.Env, snap: Snapshot) -> np.ndarray:
     return np.array(snap.observation, copy=True)
 
 
+def _tcp_velocity(action: np.ndarray) -> np.ndarray:
+    """The TCP velocity (m/s) that action(s) (…, 4) command: xyz clipped to [−1, 1] as the
+    env does, times the mocap step over the control period."""
+    return np.clip(action[..., :3], -1.0, 1.0) * (ACTION_SCALE / STEP_SECONDS)
+
+
 class MetaWorldPickPlaceWallTask(Task):
     """Meta-World pick-place-wall-v3 through ``Meta-World/MT1`` (Table A.3).
 
@@ -385,12 +391,19 @@ class MetaWorldPickPlaceWallTask(Task):
         if action is not None:
             commanded = np.asarray(action, dtype=np.float64)
             check_finite("Meta-World action", commanded, (4,))
-            velocity = np.clip(commanded[:3], -1.0, 1.0) * ACTION_SCALE / STEP_SECONDS
+            velocity = _tcp_velocity(commanded)
         else:
             velocity = (state[:3] - state[18:21]) / STEP_SECONDS
         return Geometry(clearance=clearance, away=away, velocity=velocity,
                         approach_speed=float(-velocity @ away),
                         goal_distance=float(np.linalg.norm(state[4:7] - state[36:39])))
+
+    def commanded_velocity(self, nominal_action: np.ndarray) -> np.ndarray | None:
+        """The TCP velocity an action commands: its xyz part, clipped to [−1, 1] like the
+        env does, times the mocap step over the control period (m/s). The geometry derives
+        the state's motion from the executed action the same way, and the gate reads the
+        larger of that and the proposal's approach (Sec. 4.5.1, :meth:`Task.gate_approach`)."""
+        return _tcp_velocity(nominal_action) if nominal_action.shape[-1:] == (4,) else None
 
     def features(self, geometry: Geometry) -> np.ndarray:
         """φ(s); d_wall,norm = min(d_wall / R, 1)."""

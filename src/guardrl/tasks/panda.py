@@ -491,23 +491,13 @@ class PandaReachObstacleTask(Task):
                         approach_speed=float(-velocity @ away),
                         goal_distance=float(np.linalg.norm(flat[9:12])))
 
-    def gate_approach(self, approach_speed: Any, away: Any, nominal_action: Any) -> Any:
-        """v_app for the gate and the Recovery trigger: the larger of the motion-derived
-        v_app and the proposal's commanded approach rate −ĝᵀa_nom / Δt (m/s).
-
-        An action is an end-effector displacement, so it says where the hand goes next
-        while the measured velocity says where it went. With the velocity alone, the step
-        after a correction reads "moving away" and the gate passes a nominal that commands
-        a full step back into the plate (the velocity deadlock Sec. 4.5.1 avoids on
-        Meta-World by using the commanded action). A proposal that is not a 3-vector (or
-        rows of them) is left to the guard's own validation."""
-        nominal = np.asarray(nominal_action, dtype=np.float64)
-        g = np.asarray(away, dtype=np.float64)
-        if nominal.shape != g.shape or nominal.shape[-1:] != (3,):
-            return approach_speed
-        commanded = -np.sum(nominal * g, axis=-1) / CONTROL_DT
-        out = np.maximum(approach_speed, commanded)
-        return float(out) if out.ndim == 0 else out
+    def commanded_velocity(self, nominal_action: np.ndarray) -> np.ndarray | None:
+        """An action is an end-effector displacement over one control step: v = a / Δt
+        (m/s), the units of the observed ee velocity. The gate's v_app is then the larger of
+        the motion-derived one and −ĝᵀa_nom / Δt (:meth:`Task.gate_approach`)."""
+        if nominal_action.shape[-1:] != (3,):
+            return None
+        return nominal_action / CONTROL_DT
 
     def features(self, geometry: Geometry) -> np.ndarray:
         """φ(s) of Appendix A.2 (9-D)."""
