@@ -201,8 +201,8 @@ def panda_online_stage() -> OnlineStage:
     * θ_rec 0.60 (table: 0.80): inside δ_enter the reference critic's Q̂_H(a_nom) read
       0.69–0.80 one step before the hard frame and 0.50–0.65 the step before that.
 
-    The gate's v_app also counts the commanded approach (:meth:`PandaReachObstacleTask
-    .gate_approach`). Chosen on 60 selection-pool episodes (seeds 5,000,000 + i, never
+    The gate's v_app also counts the commanded approach (:meth:`Task.gate_approach` with
+    :meth:`PandaReachObstacleTask.commanded_velocity`). Chosen on 60 selection-pool episodes (seeds 5,000,000 + i, never
     evaluated; ``scripts/deploy_sweep.py``) with the guard trained on the table's values:
     collision rate 0.20 as trained, 0.083 with the commanded gate and θ_H^high 0.25, 0.017
     adding δ_enter 0.03 m (0.000 also lowering θ_rec to 0.50; 0.117 with those three
