@@ -116,6 +116,7 @@ def test_gate_counts_the_commanded_approach(task: MetaWorldPickPlaceWallTask) ->
                               np.stack([into, 0.5 * into]))
     np.testing.assert_allclose(rows, [0.8, 1.2])
     assert task.gate_approach(0.1, away, np.zeros(3)) == 0.1
+    assert task.gate_approach(0.1, away, np.array(list("abcd"))) == 0.1  # not numeric
     assert make_task("pointmaze-medium").gate_approach(0.1, away[:2], into[:2]) == 0.1
 
 

@@ -202,18 +202,18 @@ def panda_online_stage() -> OnlineStage:
       0.69–0.80 one step before the hard frame and 0.50–0.65 the step before that.
 
     The gate's v_app also counts the commanded approach (:meth:`Task.gate_approach` with
-    :meth:`PandaReachObstacleTask.commanded_velocity`). Chosen on 60 selection-pool episodes (seeds 5,000,000 + i, never
-    evaluated; ``scripts/deploy_sweep.py``) with the guard trained on the table's values:
-    collision rate 0.20 as trained, 0.083 with the commanded gate and θ_H^high 0.25, 0.017
-    adding δ_enter 0.03 m (0.000 also lowering θ_rec to 0.50; 0.117 with those three
-    thresholds but without the commanded gate), task success 0.967 throughout. Guards
-    trained with θ_rec 0.50 lost task success (0.95 on the same pool, 0.925 on the held-out
-    episodes, from Recovery locks that keep the arm out of the passage), and deployed with
-    θ_rec 0.80 recovered it (0.967, collision rate 0.083 instead of 0.067), so θ_rec stayed
-    at the table's 0.80 then. A guard trained with θ_H^high 0.25 (and θ_rec 0.80) still let
-    collisions through (0.067 on the pool, 0.135 held out): right after a correction the
-    nominal's Q̂_H read 0.22–0.25 and passed; deployed with θ_H^high 0.15 (or 0.10) it had
-    none on the pool at the same success, hence 0.15.
+    :meth:`PandaReachObstacleTask.commanded_velocity`). Chosen on 60 selection-pool episodes
+    (seeds 5,000,000 + i, never evaluated; ``scripts/deploy_sweep.py``) with the guard
+    trained on the table's values: collision rate 0.20 as trained, 0.083 with the commanded
+    gate and θ_H^high 0.25, 0.017 adding δ_enter 0.03 m (0.000 also lowering θ_rec to 0.50;
+    0.117 with those three thresholds but without the commanded gate), task success 0.967
+    throughout. Guards trained with θ_rec 0.50 lost task success (0.95 on the same pool,
+    0.925 on the held-out episodes, from Recovery locks that keep the arm out of the
+    passage), and deployed with θ_rec 0.80 recovered it (0.967, collision rate 0.083 instead
+    of 0.067), so θ_rec stayed at the table's 0.80 then. A guard trained with θ_H^high 0.25
+    (and θ_rec 0.80) still let collisions through (0.067 on the pool, 0.135 held out): right
+    after a correction the nominal's Q̂_H read 0.22–0.25 and passed; deployed with θ_H^high
+    0.15 (or 0.10) it had none on the pool at the same success, hence 0.15.
 
     θ_rec was chosen later, on 300 selection-pool episodes per training seed with the guards
     trained at 0.80 (ε_unsafe 0.04 m). Their remaining collisions (4 of 300 on each seed;

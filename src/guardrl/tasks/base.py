@@ -130,9 +130,11 @@ class Task(abc.ABC):
         using the commanded action). Works on one state (a float, ĝ (D,), a_nom (A,)) or on
         rows ((N,), (N, D), (N, A)); a proposal of the wrong shape is left to the guard's
         own validation (the motion-derived v_app is returned)."""
-        nominal = np.asarray(nominal_action, dtype=np.float64)
+        nominal = np.asarray(nominal_action)
+        if nominal.dtype.kind not in "biuf" or nominal.ndim not in (1, 2):
+            return approach_speed
+        velocity = self.commanded_velocity(nominal.astype(np.float64, copy=False))
         g = np.asarray(away, dtype=np.float64)
-        velocity = self.commanded_velocity(nominal) if nominal.ndim in (1, 2) else None
         if velocity is None or velocity.shape != g.shape:
             return approach_speed
         out = np.maximum(approach_speed, -np.sum(velocity * g, axis=-1))
