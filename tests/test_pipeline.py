@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -200,3 +201,55 @@ def test_crash_during_critic_training_keeps_the_earlier_checkpoint(
         pipeline.run_train_critic(stage)
     assert path.read_bytes() == before
     load_critic(path)
+
+
+def test_reproduce_skips_done_stages_and_keeps_their_wall_times(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The orchestration of ``guardrl reproduce`` (each stage replaced by a stand-in that
+    writes the artifact reproduce checks for): a second run skips the done stages, and its
+    reproduce.json still reports what they cost when they ran (the stage ledger)."""
+    import time
+
+    run_dir, results = tmp_path / "run", tmp_path / "results"
+    ran: list[str] = []
+
+    def artifact(rel: str, text: str = "{}") -> Any:
+        def stage(arg: Any) -> dict[str, Any]:
+            ran.append(rel)
+            time.sleep(0.2 if rel.startswith("dataset") else 0.0)
+            path = run_dir / rel
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(text)
+            return {}
+        return stage
+
+    monkeypatch.setattr(pipeline, "run_collect", artifact("dataset/guardrl.json"))
+    monkeypatch.setattr(pipeline, "run_train_nominal", artifact("nominal/actor.pt"))
+    monkeypatch.setattr(pipeline, "run_train_critic", artifact("critic/critic.pt"))
+    monkeypatch.setattr(pipeline, "run_train_guard",
+                        artifact("online/seed0/summary.json", '{"steps": 50}'))
+    monkeypatch.setattr(pipeline, "run_evaluate", lambda arg: ran.append("evaluate") or {
+        "results": "r.json", "figures": [], "methods": {}})
+    monkeypatch.setattr(pipeline, "run_bench_latency", lambda arg: ran.append("latency"))
+    stage = pipeline.ReproduceStage(task="pointmaze-medium", run_dir=run_dir,
+                                    training_seeds=(0,), online_steps=50, episodes=2,
+                                    results_dir=results, progress=False)
+    first = pipeline.run_reproduce(stage)
+    assert len(ran) == 6
+    assert set(first["stage_seconds"]) == set(first["recorded_stage_seconds"])
+    assert first["recorded_stage_seconds"]["collect"] >= 0.2
+
+    ran.clear()
+    second = pipeline.run_reproduce(stage)
+    assert ran == ["evaluate", "latency"]
+    assert set(second["stage_seconds"]) == {"evaluate", "bench-latency"}
+    assert second["recorded_stage_seconds"]["collect"] == first["recorded_stage_seconds"]["collect"]
+    assert {"train-nominal", "train-critic", "train-guard seed 0"} <= set(
+        second["recorded_stage_seconds"])
+    written = json.loads((results / "pointmaze-medium" / "reproduce.json").read_text())
+    assert written["recorded_total_seconds"] == second["recorded_total_seconds"] >= 0.2
+
+    (run_dir / pipeline.STAGE_LEDGER).write_text("[1, 2")
+    with pytest.raises(ConfigError, match="reproduce_stages.json: unreadable stage ledger"):
+        pipeline.run_reproduce(stage)
+    assert json.loads((results / "pointmaze-medium" / "reproduce.json").read_text()) == written

@@ -129,6 +129,11 @@ def _reproduce(task: str, args: list[str]) -> None:
     print("\n" + methods_table(summary))
     print(f"\nresults: {summary['results']}; figures: {', '.join(summary['figures'])}")
     print(f"stage wall times (s): {summary['stage_seconds']}")
+    skipped = {k: v for k, v in summary["recorded_stage_seconds"].items()
+               if k not in summary["stage_seconds"]}
+    if skipped:
+        print(f"skipped stages, as recorded when they ran (s): {skipped}; all stages "
+              f"{summary['recorded_total_seconds'] / 60:.1f} min")
 
 
 def _demo() -> None:

@@ -886,6 +886,28 @@ def expected_seconds(stage: ReproduceStage) -> float:
     return 40 + 40 + 450 + training + online + evaluation
 
 
+STAGE_LEDGER = "reproduce_stages.json"
+"""Per run folder: the wall time (and commit) of the invocation that last ran each stage of
+``guardrl reproduce``, so a resumed reproduction still reports what every stage cost."""
+
+
+def read_stage_ledger(run_dir: Path) -> dict[str, dict[str, Any]]:
+    """The run folder's :data:`STAGE_LEDGER` ({} if there is none yet)."""
+    path = Path(run_dir) / STAGE_LEDGER
+    if not path.is_file():
+        return {}
+    try:
+        ledger = json.loads(path.read_text())
+        if not isinstance(ledger, dict) or not all(
+                isinstance(e, dict) and isinstance(e.get("seconds"), (int, float))
+                for e in ledger.values()):
+            raise ValueError("expected {stage: {\"seconds\": number, ...}}")
+    except ValueError as exc:
+        raise ConfigError(f"{path}: unreadable stage ledger ({exc}); it only records stage "
+                          f"wall times, so delete it to start a new one") from exc
+    return ledger
+
+
 def run_reproduce(stage: ReproduceStage, say: Any = None) -> dict[str, Any]:
     """Run (or resume) the whole pipeline for ``stage.task``; ``say`` prints progress."""
     from guardrl import presets
@@ -894,12 +916,15 @@ def run_reproduce(stage: ReproduceStage, say: Any = None) -> dict[str, Any]:
     run_dir, task = Path(stage.run_dir), stage.task
     clock = Stopwatch()
     timings: dict[str, float] = {}
+    ledger = read_stage_ledger(run_dir)
 
     def timed(name: str, fn: Any, arg: Any) -> Any:
         start = Stopwatch()
         say(f"[{clock.seconds / 60:5.1f} min] {name} ...")
         out = fn(arg)
         timings[name] = round(start.seconds, 1)
+        ledger[name] = {"seconds": timings[name], "git_commit": git_commit()}
+        atomic_write_json(run_dir / STAGE_LEDGER, ledger)
         return out
 
     if not (run_dir / "dataset" / "guardrl.json").is_file():
@@ -941,8 +966,11 @@ def run_reproduce(stage: ReproduceStage, say: Any = None) -> dict[str, Any]:
         presets.latency_stage(task), run_dir=run_dir, training_seed=stage.training_seeds[0],
         results_dir=stage.results_dir))
     # the whole reproduction's wall time, not the evaluate stage's (which evaluation carries)
+    recorded = {name: entry["seconds"] for name, entry in ledger.items()}
     summary = {"task": task, "stage_seconds": timings, **evaluation,
                "evaluate_wall_clock_seconds": evaluation.get("wall_clock_seconds"),
+               "recorded_stage_seconds": recorded,
+               "recorded_total_seconds": round(sum(recorded.values()), 1),
                "wall_clock_seconds": round(clock.seconds, 1)}
     atomic_write_json(Path(stage.results_dir) / task / "reproduce.json",
                       {**_result_header(clock.seconds), **summary})
