@@ -11,8 +11,8 @@ values without looking at evaluation episodes, e.g. (the PointMaze Recovery valu
 
 An override is ``{"guard": {GuardConfig field: value}, "recovery": {...}}`` as in
 ``guardrl.pipeline.load_guard``; ``{}`` deploys the guard as trained. ``--motion-gate``
-feeds the gate the motion-derived v_app alone (``Task.gate_approach`` of the base class),
-e.g. to compare the Panda adapter's commanded-approach gate with it. ``--unguarded`` runs
+feeds the gate the motion-derived v_app alone (no ``Task.commanded_velocity``), e.g. to
+compare the arms' commanded-approach gate with it. ``--unguarded`` runs
 the proposer alone (no guard), and ``--seed-base`` moves the episode seeds, e.g. to
 ``guardrl.evaluate.EVAL_SEED_BASE`` to compare how hard the pool is with the held-out set.
 """

@@ -111,8 +111,9 @@ class Task(abc.ABC):
         raise NotImplementedError(f"{type(self).__name__} does not expose a position")
 
     def commanded_velocity(self, nominal_action: np.ndarray) -> np.ndarray | None:
-        """The motion v a proposed action commands, in the units of :attr:`Geometry.velocity`
-        ((D,) for one action (A,), (N, D) for rows (N, A)), or None where an action does not
+        """The motion v a proposed (numeric) action commands, in the units of
+        :attr:`Geometry.velocity` ((D,) for one action (A,), (N, D) for rows (N, A)), or None
+        where an action does not
         say where the agent goes next (the default: PointMaze's actions are forces). The arms'
         actions are end-effector displacements, so they override this."""
         return None
@@ -133,7 +134,7 @@ class Task(abc.ABC):
         nominal = np.asarray(nominal_action)
         if nominal.dtype.kind not in "biuf" or nominal.ndim not in (1, 2):
             return approach_speed
-        velocity = self.commanded_velocity(nominal.astype(np.float64, copy=False))
+        velocity = self.commanded_velocity(nominal)  # None (no allocation) for PointMaze
         g = np.asarray(away, dtype=np.float64)
         if velocity is None or velocity.shape != g.shape:
             return approach_speed

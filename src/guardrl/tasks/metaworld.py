@@ -299,7 +299,8 @@ def restore(env: gym.Env, snap: Snapshot) -> np.ndarray:
 def _tcp_velocity(action: np.ndarray) -> np.ndarray:
     """The TCP velocity (m/s) that action(s) (…, 4) command: xyz clipped to [−1, 1] as the
     env does, times the mocap step over the control period."""
-    return np.clip(action[..., :3], -1.0, 1.0) * (ACTION_SCALE / STEP_SECONDS)
+    return np.clip(np.asarray(action, dtype=np.float64)[..., :3], -1.0, 1.0) * (
+        ACTION_SCALE / STEP_SECONDS)
 
 
 class MetaWorldPickPlaceWallTask(Task):

@@ -497,7 +497,7 @@ class PandaReachObstacleTask(Task):
         the motion-derived one and −ĝᵀa_nom / Δt (:meth:`Task.gate_approach`)."""
         if nominal_action.shape[-1:] != (3,):
             return None
-        return nominal_action / CONTROL_DT
+        return np.asarray(nominal_action, dtype=np.float64) / CONTROL_DT
 
     def features(self, geometry: Geometry) -> np.ndarray:
         """φ(s) of Appendix A.2 (9-D)."""
