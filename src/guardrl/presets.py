@@ -116,7 +116,11 @@ POINTMAZE_RECOVERY_SCALE = 2.0
 POINTMAZE_RECOVERY_ENTER = 0.35
 """PointMaze δ_enter (Table B.3: 0.25)."""
 POINTMAZE_RECOVERY_EXIT = 0.45
-"""PointMaze Recovery exit clearance (Table B.3: 0.35), 0.10 beyond δ_enter as there."""
+"""PointMaze Recovery exit clearance (Table B.3: 0.35), 0.10 beyond δ_enter as there. A
+one-cell corridor's centre has 0.5 − 0.1 (ball radius) = 0.4 m clearance, so in corridors
+the lock ends by :data:`POINTMAZE_RECOVERY_MAX_LOCK`, not here."""
+POINTMAZE_RECOVERY_MAX_LOCK = 8
+"""PointMaze Recovery max lock steps (Table B.3: 20)."""
 
 
 def pointmaze_online_stage(task_name: str) -> OnlineStage:
@@ -136,9 +140,20 @@ def pointmaze_online_stage(task_name: str) -> OnlineStage:
     tables, 0.29 with amplitude 2, 0.09 with both changes; the trained nominal stayed at
     success 1.0 with no collision in all three (``scripts/deploy_sweep.py``; the guards there
     were trained with δ_enter 0.25 and deployed with the override). The escape reference
-    keeps Table B.4's a_max = 1."""
+    keeps Table B.4's a_max = 1.
+
+    A third change followed: Recovery max lock :data:`POINTMAZE_RECOVERY_MAX_LOCK` = 8
+    steps instead of 20. With exit 0.45 a lock in a one-cell corridor can only end at the
+    max lock, so every Recovery there lasted 20 steps. On 40 selection-pool episodes per
+    maze with the guards trained at 20 (``scripts/deploy_sweep.py pointmaze-M
+    runs/pointmaze-M 40 clean,seeker '{}' '{"guard": {"recovery_max_lock": 8}}' …``):
+    Medium mean steps 266 → 241 (success 1.0), seeker hard-frame ratio 0.14 → 0.00; Large
+    success 0.925 → 0.975, mean steps 547 → 482, seeker 0.051 → 0.00; no clean collision
+    in any. Max lock 5 and 12 did about as well (Large success 0.975 / 0.95); exit 0.38
+    (reachable in a corridor) with lock 20 changed little (Large 0.925, seeker 0.10)."""
     guard = GuardConfig(recovery_enter=POINTMAZE_RECOVERY_ENTER,
-                        recovery_exit=POINTMAZE_RECOVERY_EXIT)
+                        recovery_exit=POINTMAZE_RECOVERY_EXIT,
+                        recovery_max_lock=POINTMAZE_RECOVERY_MAX_LOCK)
     return OnlineStage(task=task_name, run_dir=RUNS / task_name, online=OnlineConfig(),
                        guard=guard, recovery=RecoveryConfig(scale=POINTMAZE_RECOVERY_SCALE))
 
