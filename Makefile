@@ -96,15 +96,15 @@ bench-panda: $(STAMP)
 		--nominal-steps $(PANDA_NOMINAL_STEPS) --online-steps $(PANDA_ONLINE_STEPS) --no-progress
 
 # Issue 8 ablation: the Medium guard retrained (seed 0, ONLINE_STEPS) with a Recovery
-# residual of amplitude 2 but Table B.3's δ_enter 0.25 / exit 0.35 (the preset uses 0.35 /
-# 0.45), then the robustness suite (-> results/ablations/recovery_scale2/pointmaze-medium/).
+# residual of amplitude 2 but Table B.3's δ_enter 0.25 / exit 0.35 and max lock 20 (the
+# preset uses 0.35 / 0.45 and 8), then the robustness suite (-> results/ablations/recovery_scale2/pointmaze-medium/).
 # Reuses the dataset, nominal and offline critic of runs/pointmaze-medium.
 bench-robustness-recovery-scale2: $(STAMP)
 	mkdir -p runs/pointmaze-medium-rscale2
 	for p in dataset nominal critic; do ln -sfn ../pointmaze-medium/$$p runs/pointmaze-medium-rscale2/$$p; done
 	OMP_NUM_THREADS=1 $(BIN)/guardrl train-guard pointmaze-medium --run-dir runs/pointmaze-medium-rscale2 \
 		--online.total-steps $(ONLINE_STEPS) --online.seed 0 --recovery.scale 2.0 \
-		--guard.recovery-enter 0.25 --guard.recovery-exit 0.35 --no-progress
+		--guard.recovery-enter 0.25 --guard.recovery-exit 0.35 --guard.recovery-max-lock 20 --no-progress
 	OMP_NUM_THREADS=1 $(BIN)/guardrl robustness pointmaze-medium --run-dir runs/pointmaze-medium-rscale2 \
 		--results-dir results/ablations/recovery_scale2 --no-progress
 
