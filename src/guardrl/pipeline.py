@@ -865,12 +865,13 @@ class ReproduceStage:
 
 ONLINE_STEPS_PER_SECOND = 100.0
 """Online-learning throughput measured on the 2-core reference machine (PointMaze: 30,000
-steps in 224–337 s per seed, results/pointmaze-*/reproduce.json)."""
+steps in 214–323 s per seed, results/pointmaze-*/reproduce.json)."""
 
 
-SAC_HER_STEPS_PER_SECOND = 44.0
-"""SAC + HER nominal training throughput on the reference machine (Panda: 40,000 steps in
-911 s, results/panda-reach-obstacle/nominal.json)."""
+SAC_HER_STEPS_PER_SECOND = 55.0
+"""SAC + HER nominal training throughput on the reference machine (Panda: 40,000 steps of
+SAC + HER in 583 s, results/panda-reach-obstacle/nominal.json, and in 911 s at commit
+6f23124 with other jobs on both cores)."""
 
 
 def expected_seconds(stage: ReproduceStage) -> float:

@@ -113,9 +113,9 @@ class Task(abc.ABC):
     def commanded_velocity(self, nominal_action: np.ndarray) -> np.ndarray | None:
         """The motion v a proposed (numeric) action commands, in the units of
         :attr:`Geometry.velocity` ((D,) for one action (A,), (N, D) for rows (N, A)), or None
-        where an action does not
-        say where the agent goes next (the default: PointMaze's actions are forces). The arms'
-        actions are end-effector displacements, so they override this."""
+        where an action does not say where the agent goes next (the default: PointMaze's
+        actions are forces). The arms' actions are end-effector displacements, so they
+        override this."""
         return None
 
     def gate_approach(self, approach_speed: Any, away: Any, nominal_action: Any) -> Any:
