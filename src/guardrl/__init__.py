@@ -16,7 +16,18 @@ if TYPE_CHECKING:
 
 __version__ = "0.1.0"
 
-__all__ = ["__version__", "load"]
+__all__ = ["Decision", "GuardConfig", "Guardrail", "RecoveryLock", "Tier", "__version__", "load"]
+
+_RUNTIME_NAMES = ("Decision", "GuardConfig", "Guardrail", "RecoveryLock", "Tier")
+
+
+def __getattr__(name: str) -> Any:
+    """The runtime's main types, imported on first use (``guardrl.RecoveryLock``, ...)."""
+    if name in _RUNTIME_NAMES:
+        from guardrl import guard
+
+        return getattr(guard, name)
+    raise AttributeError(f"module 'guardrl' has no attribute {name!r}")
 
 
 def load(path: str | os.PathLike[str], task: Any = None, max_batch: int = 256,

@@ -30,7 +30,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from guardrl.errors import GuardrlError
+from guardrl.errors import ConfigError, GuardrlError
 
 USAGE = __doc__.split("\n\n")[1] if __doc__ else ""
 
@@ -63,6 +63,14 @@ def _stages() -> dict[str, tuple[Callable[[str], Any], Callable[[Any], dict[str,
                                  "Meta-World threshold calibration (Appendix A): d_wall of a "
                                  "wall-avoiding expert vs a wall-hugging reference."),
     }
+
+
+def preset(stage: str, task: str) -> Any:
+    """The preset config of ``guardrl STAGE TASK`` before any flag is applied."""
+    stages = _stages()
+    if stage not in stages:
+        raise ConfigError(f"unknown stage {stage!r}; stages: {', '.join(stages)}")
+    return stages[stage][0](task)
 
 
 def _run_paired(stage: Any) -> dict[str, Any]:
