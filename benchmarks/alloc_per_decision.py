@@ -10,7 +10,7 @@ import tracemalloc
 
 import numpy as np
 
-from guardrl import pipeline
+from guardrl.experiments import pipeline
 
 
 def main() -> None:

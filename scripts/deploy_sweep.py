@@ -1,7 +1,7 @@
 """Selection-pool sweep of deployment overrides of a trained guard.
 
 Evaluates the guard of ``RUN/online/seed0`` with each override on selection-pool episodes
-(seeds 5,000,000 + i: never an evaluation seed, see ``guardrl.evaluate.EVAL_SEED_BASE``)
+(seeds 5,000,000 + i: never an evaluation seed, see ``guardrl.evaluation.rollout.EVAL_SEED_BASE``)
 in front of the trained nominal (``clean``) and/or the collision-seeking nominal of the
 robustness suite (``seeker``), and prints one JSON line per override. Used to choose preset
 values without looking at evaluation episodes, e.g. (the PointMaze Recovery values)::
@@ -10,11 +10,11 @@ values without looking at evaluation episodes, e.g. (the PointMaze Recovery valu
         clean,seeker '{"guard": {"recovery_enter": 0.35, "recovery_exit": 0.45}}'
 
 An override is ``{"guard": {GuardConfig field: value}, "recovery": {...}}`` as in
-``guardrl.pipeline.load_guard``; ``{}`` deploys the guard as trained. ``--motion-gate``
+``guardrl.experiments.pipeline.load_guard``; ``{}`` deploys the guard as trained. ``--motion-gate``
 feeds the gate the motion-derived v_app alone (no ``Task.commanded_velocity``), e.g. to
 compare the arms' commanded-approach gate with it. ``--unguarded`` runs
 the proposer alone (no guard), and ``--seed-base`` moves the episode seeds, e.g. to
-``guardrl.evaluate.EVAL_SEED_BASE`` to compare how hard the pool is with the held-out set.
+``guardrl.evaluation.rollout.EVAL_SEED_BASE`` to compare how hard the pool is with the held-out set.
 """
 
 from __future__ import annotations
@@ -24,9 +24,9 @@ import json
 
 from _run import add_run_arguments, open_run
 
-from guardrl.evaluate import GuardedPolicy, run_episode, summarize
-from guardrl.pipeline import load_guard, online_dir
-from guardrl.robustness import CollisionSeeker
+from guardrl.evaluation.faults import CollisionSeeker
+from guardrl.evaluation.rollout import GuardedPolicy, run_episode, summarize
+from guardrl.experiments.pipeline import load_guard, online_dir
 
 METRICS = ("task_success", "collision_rate", "hard_frame_ratio", "mean_steps", "min_clearance",
            "recovery_steps", "soft_accepted")

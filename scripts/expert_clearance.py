@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from guardrl.evaluate import EVAL_SEED_BASE, run_episode, summarize
+from guardrl.evaluation.rollout import EVAL_SEED_BASE, run_episode, summarize
 from guardrl.tasks import make_task
 
 

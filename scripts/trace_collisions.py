@@ -23,8 +23,8 @@ import json
 import numpy as np
 from _run import add_run_arguments, open_run
 
-from guardrl.evaluate import propose
-from guardrl.pipeline import load_guard, online_dir
+from guardrl.evaluation.rollout import propose
+from guardrl.experiments.pipeline import load_guard, online_dir
 
 
 def main() -> None:

@@ -14,7 +14,7 @@ warnings.filterwarnings("ignore", message=".*AdroitHand.*")
 @pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A run folder with a real 1,500-step Medium dataset and a tiny nominal."""
-    from guardrl import pipeline, presets
+    from guardrl.experiments import pipeline, presets
 
     run_dir = tmp_path_factory.mktemp("run")
     col = presets.collect_stage("pointmaze-medium")
@@ -32,7 +32,7 @@ def tiny_guard_run(tiny_run: Path, tmp_path_factory: pytest.TempPathFactory) -> 
     """``tiny_run`` plus a tiny offline critic and a 300-step online guard (seed 0)."""
     import shutil
 
-    from guardrl import pipeline, presets
+    from guardrl.experiments import pipeline, presets
 
     run_dir = tmp_path_factory.mktemp("guard_run")
     for part in ("dataset", "nominal"):
@@ -46,7 +46,7 @@ def tiny_guard_run(tiny_run: Path, tmp_path_factory: pytest.TempPathFactory) -> 
 
 
 def tiny_online_stage(run_dir: Path, total_steps: int, seed: int = 0) -> object:
-    from guardrl import presets
+    from guardrl.experiments import presets
 
     st = presets.online_stage("pointmaze-medium")
     return replace(st, run_dir=run_dir, progress=False,

@@ -19,7 +19,6 @@ import numpy as np
 import pytest
 
 import guardrl
-from guardrl import bundle, pipeline
 from guardrl.errors import (
     ArtifactError,
     BundleTruncatedError,
@@ -28,7 +27,10 @@ from guardrl.errors import (
     NotABundleError,
     SpecMismatchError,
 )
-from guardrl.guard import Guardrail, RecoveryLock, Tier
+from guardrl.experiments import pipeline
+from guardrl.runtime import bundle
+from guardrl.runtime.guard import Guardrail
+from guardrl.runtime.records import RecoveryLock, Tier
 from guardrl.tasks import make_task
 from guardrl.tasks.pointmaze import PointMazeTask
 
@@ -231,14 +233,13 @@ print(json.dumps({{"modules": sorted(sys.modules), "optimisers": optimisers,
                          check=True, timeout=120)
     result = json.loads(out.stdout.strip().splitlines()[-1])
     modules = set(result["modules"])
-    training = ("guardrl.critic", "guardrl.recovery", "guardrl.online", "guardrl.learner",
-                "guardrl.pipeline", "guardrl.presets", "guardrl.labels", "guardrl.data",
-                "guardrl.nominal", "guardrl.baselines", "guardrl.evaluate",
-                "guardrl.robustness", "guardrl.perturb", "guardrl.cli", "guardrl.onnx_export",
-                "guardrl.tasks", "stable_baselines3", "minari", "tyro")
+    training = ("guardrl.training", "guardrl.experiments", "guardrl.data", "guardrl.nominal",
+                "guardrl.baselines", "guardrl.evaluation", "guardrl.cli",
+                "guardrl.runtime.onnx_export", "guardrl.runtime.reference", "guardrl.tasks",
+                "stable_baselines3", "minari", "tyro")
     leaked = sorted(m for m in modules for t in training if m == t or m.startswith(t + "."))
     assert not leaked, leaked
-    assert {"guardrl.bundle", "guardrl.guard"} <= modules
+    assert {"guardrl.runtime.bundle", "guardrl.runtime.guard"} <= modules
     assert result["optimisers"] == []
     assert result["torch_loaded"] is False
     assert result["tier"] in {t.label for t in Tier}
@@ -415,7 +416,7 @@ def test_networks_that_do_not_fit_the_spec(exported: Path, tmp_path: Path) -> No
 def test_actor_without_a_box_round_trips(tmp_path: Path,
                                          states: dict[str, np.ndarray]) -> None:
     """A Recovery Actor with no box of its own (infinite bounds) is stored and rebuilt."""
-    from guardrl.guard import NumpyRecovery
+    from guardrl.runtime.networks import NumpyRecovery
 
     source = bundle.read_bundle(bundle.DEMO_BUNDLE)
     assert source.recovery is not None

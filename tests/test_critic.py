@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from guardrl.critic import (
+from guardrl.errors import ArtifactError, ConfigError, InvalidInputError
+from guardrl.training.critic import (
     CriticConfig,
     CriticStats,
     CriticTrainer,
@@ -26,7 +27,6 @@ from guardrl.critic import (
     soft_target,
     v_loss,
 )
-from guardrl.errors import ArtifactError, ConfigError, InvalidInputError
 
 F_DIM, A_DIM = 3, 2
 

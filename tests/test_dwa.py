@@ -21,7 +21,7 @@ from guardrl.baselines.dwa import (
     sample_candidates,
 )
 from guardrl.errors import ConfigError
-from guardrl.evaluate import run_episode
+from guardrl.evaluation.rollout import run_episode
 from guardrl.tasks import make_task
 from guardrl.tasks.pointmaze import PointMazeTask, WallBoxes, WaypointExpert
 

@@ -1,5 +1,5 @@
 """Tests for the generalisation scenarios of Sec. 5.1.2: the Narrow Wall task
-(guardrl.tasks.narrow_wall) and the velocity-perturbation wrapper (guardrl.perturb).
+(guardrl.tasks.narrow_wall) and the velocity-perturbation wrapper (guardrl.evaluation.perturb).
 
 Large-maze coordinates: x = c − 5.5, y = 4 − r. The new wall sits in corridor cell (3, 5)
 (centre (−0.5, 1.0)), spanning x ∈ [−0.9, −0.1], y ∈ [0.55, 0.65]; the corridor's own
@@ -18,14 +18,14 @@ import pytest
 import guardrl.tasks as tasks_module
 from guardrl.baselines.dwa import DWAPolicy
 from guardrl.errors import ConfigError
-from guardrl.evaluate import run_episode
-from guardrl.perturb import (
+from guardrl.evaluation.perturb import (
     FORCED_TIER,
     PerturbationConfig,
     PerturbedPolicy,
     perturbation_schedule,
     push_action,
 )
+from guardrl.evaluation.rollout import run_episode
 from guardrl.tasks import Geometry, SafetyThresholds, Task, make_task
 from guardrl.tasks.narrow_wall import (
     NARROW_WALL,

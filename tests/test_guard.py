@@ -12,23 +12,15 @@ import pytest
 import torch
 from torch import nn
 
-import guardrl.guard as guard_module
-from guardrl.critic import CriticConfig, SafetyCritic
+import guardrl.runtime.guard as guard_module
 from guardrl.errors import ConfigError, InvalidInputError
-from guardrl.guard import (
-    Decision,
-    GuardConfig,
-    Guardrail,
-    NumpyRecovery,
-    NumpyTwinCritic,
-    RecoveryLock,
-    Tier,
-    Triggers,
-    accept_correction,
-    project_to_trust_region,
-    sample_trust_region,
-    time_decisions,
-)
+from guardrl.runtime.config import GuardConfig
+from guardrl.runtime.guard import Guardrail
+from guardrl.runtime.networks import NumpyRecovery, NumpyTwinCritic
+from guardrl.runtime.records import Decision, RecoveryLock, Tier, Triggers
+from guardrl.runtime.rules import accept_correction, project_to_trust_region, sample_trust_region
+from guardrl.runtime.timing import time_decisions
+from guardrl.training.critic import CriticConfig, SafetyCritic
 
 F_DIM, A_DIM, HIDDEN = 3, 2, 16
 OFFSET = 2.0  # hidden units carry a + OFFSET > 0, so ReLU is the identity on the box
@@ -794,7 +786,7 @@ def test_decide_never_touches_torch(monkeypatch: pytest.MonkeyPatch) -> None:
 
 def test_guard_module_has_no_training_imports() -> None:
     source = Path(inspect.getfile(guard_module)).read_text()
-    for banned in ("torch.optim", "import optim", "CriticTrainer", "guardrl.recovery",
+    for banned in ("torch.optim", "import optim", "CriticTrainer", "guardrl.training.recovery",
                    ".backward(", "print("):
         assert banned not in source, banned
 
@@ -812,6 +804,6 @@ def test_time_decisions_reports_each_tier() -> None:
 
 
 def test_trace_codes_do_not_collide() -> None:
-    from guardrl.perturb import FORCED_TIER
+    from guardrl.evaluation.perturb import FORCED_TIER
 
     assert FORCED_TIER not in {int(t) for t in Tier}

@@ -8,9 +8,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from guardrl import pipeline
 from guardrl.errors import ConfigError, InvalidInputError
-from guardrl.guard import GuardConfig, Guardrail, Tier
+from guardrl.experiments import pipeline
+from guardrl.runtime.config import GuardConfig
+from guardrl.runtime.guard import Guardrail
+from guardrl.runtime.records import Tier
 
 LOW, HIGH = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
 ROOT = pipeline.ARTIFACTS / "pointmaze-medium"

@@ -10,8 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from guardrl import pipeline
-from guardrl.guard import Guardrail, Tier
+from guardrl.experiments import pipeline
+from guardrl.runtime.guard import Guardrail
+from guardrl.runtime.records import Tier
 
 LOW, HIGH = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
 ROOT = pipeline.ARTIFACTS / "pointmaze-medium"

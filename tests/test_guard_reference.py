@@ -1,5 +1,5 @@
 """The fast guard (numpy copies, hand-written backprop, preallocated buffers) decides like
-the literal torch-autograd reference path (:mod:`guardrl.guard_reference`): the same tier
+the literal torch-autograd reference path (:mod:`guardrl.runtime.reference`): the same tier
 and the same action within 1e-5, on states recorded from real guarded PointMaze episodes
 with the committed demo guard."""
 
@@ -11,12 +11,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from guardrl import latency, pipeline
-from guardrl.evaluate import eval_seeds
-from guardrl.guard import GuardConfig, Guardrail
-from guardrl.guard_reference import ReferenceGuard
+from guardrl.evaluation import latency
+from guardrl.evaluation.rollout import eval_seeds
+from guardrl.experiments import pipeline
 from guardrl.nominal.bc import box_bounds
 from guardrl.nominal.load import load_run_nominal
+from guardrl.runtime.config import GuardConfig
+from guardrl.runtime.guard import Guardrail
+from guardrl.runtime.reference import ReferenceGuard
 from guardrl.tasks import make_task
 
 ROOT = pipeline.ARTIFACTS / "pointmaze-medium"

@@ -16,13 +16,13 @@ from gymnasium.error import ResetNeeded
 from gymnasium.utils.env_checker import check_env
 
 import guardrl
-import guardrl.wrappers
-from guardrl.bundle import DEMO_BUNDLE
+import guardrl.runtime.wrappers
 from guardrl.errors import InvalidInputError, SpecMismatchError
-from guardrl.guard import Tier
+from guardrl.runtime.bundle import DEMO_BUNDLE
+from guardrl.runtime.records import Tier
+from guardrl.runtime.wrappers import GuardedEnv, episode_guard_seed
 from guardrl.tasks import make_task
 from guardrl.tasks.pointmaze import PointMazeTask
-from guardrl.wrappers import GuardedEnv, episode_guard_seed
 
 TASK = "pointmaze-medium"
 WALL_HEADING = np.array([1.0, 0.0], dtype=np.float32)
@@ -100,7 +100,7 @@ def test_info_reports_each_decision(task: PointMazeTask) -> None:
 
 def test_rollout_matches_the_guard_driven_by_hand(task: PointMazeTask) -> None:
     """A real PointMaze episode with the trained BC nominal: GuardedEnv executes exactly the
-    actions of the loop of guardrl.evaluate (geometry -> features -> decide)."""
+    actions of the loop of guardrl.evaluation.rollout (geometry -> features -> decide)."""
     from guardrl.nominal.bc import load_nominal, make_nominal
 
     actor, _ = load_nominal(DEMO_BUNDLE.parent / "nominal" / "actor.pt")
@@ -280,6 +280,6 @@ def test_nan_observation(task: PointMazeTask) -> None:
 
 
 def test_docstring_example_runs() -> None:
-    result = doctest.testmod(guardrl.wrappers, raise_on_error=False)
+    result = doctest.testmod(guardrl.runtime.wrappers, raise_on_error=False)
     assert result.attempted >= 10
     assert result.failed == 0

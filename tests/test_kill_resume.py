@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from guardrl.critic import load_critic
 from guardrl.data.dataset import load_dataset
+from guardrl.training.critic import load_critic
 
 
 def _cli(args: list[str]) -> subprocess.Popen[bytes]:

@@ -1,4 +1,4 @@
-"""Tests for guardrl.labels against hand-computed values of Eqs. 4.2–4.5."""
+"""Tests for guardrl.data.labels against hand-computed values of Eqs. 4.2–4.5."""
 
 from __future__ import annotations
 
@@ -7,8 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from guardrl.errors import ConfigError
-from guardrl.labels import (
+from guardrl.data.labels import (
     LabelConfig,
     alignment_term,
     anticipatory_risk,
@@ -22,6 +21,7 @@ from guardrl.labels import (
     soft_label,
     unsafe_indicator,
 )
+from guardrl.errors import ConfigError
 
 CFG = LabelConfig()
 R = CFG.active_range
@@ -308,7 +308,7 @@ def test_config_error_is_value_error() -> None:
 
 
 def test_anticipatory_risk_on_episodes_shorter_than_the_horizon() -> None:
-    from guardrl.labels import LabelConfig, anticipatory_risk
+    from guardrl.data.labels import LabelConfig, anticipatory_risk
 
     risk = anticipatory_risk(np.array([0.05, 0.05, 0.5]), np.array([True, False, False]),
                              LabelConfig(horizon=10, risk_discount=0.5))

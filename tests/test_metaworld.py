@@ -12,8 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from guardrl.evaluate import EVAL_SEED_BASE
-from guardrl.recovery import RecoveryConfig, escape_residual, lift_bias
+from guardrl.evaluation.rollout import EVAL_SEED_BASE
 from guardrl.tasks import make_task
 from guardrl.tasks.base import away_in_action_space
 from guardrl.tasks.metaworld import (
@@ -26,6 +25,7 @@ from guardrl.tasks.metaworld import (
     snapshot,
     task_pool,
 )
+from guardrl.training.recovery import RecoveryConfig, escape_residual, lift_bias
 
 warnings.filterwarnings("ignore", module="gymnasium.utils.passive_env_checker")
 
@@ -178,7 +178,7 @@ def tiny_mw_run(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-un
     300-step Recovery RL model, all on the real Meta-World env."""
     from dataclasses import replace
 
-    from guardrl import pipeline, presets
+    from guardrl.experiments import pipeline, presets
 
     run_dir = tmp_path_factory.mktemp("mw_run")
     col = presets.collect_stage(TASK)
@@ -220,7 +220,7 @@ def test_collected_data_has_4d_actions_and_8d_features(tiny_mw_run) -> None:  # 
 
 @pytest.mark.parametrize("protocol", ["paired", "mt1_official"])
 def test_protocols_write_results_with_cis_and_contingency(tiny_mw_run, tmp_path, protocol) -> None:  # type: ignore[no-untyped-def]
-    from guardrl.paired import PairedStage, run_paired
+    from guardrl.experiments.paired import PairedStage, run_paired
 
     stage = PairedStage(task=TASK, run_dir=tiny_mw_run, protocol=protocol, instances=2,
                         bootstrap=200, results_dir=tmp_path, progress=False,
@@ -243,9 +243,9 @@ def test_protocols_write_results_with_cis_and_contingency(tiny_mw_run, tmp_path,
 
 def test_paired_rows_start_from_the_identical_state(tiny_mw_run, tmp_path) -> None:  # type: ignore[no-untyped-def]
     """The nominal row of the paired protocol is deterministic: it equals a plain reset."""
-    from guardrl.evaluate import run_episode
+    from guardrl.evaluation.rollout import run_episode
+    from guardrl.experiments.paired import PairedStage, run_paired
     from guardrl.nominal.load import load_run_nominal
-    from guardrl.paired import PairedStage, run_paired
 
     run_paired(PairedStage(task=TASK, run_dir=tiny_mw_run, instances=2, bootstrap=10,
                            results_dir=tmp_path, progress=False, figures=False,
@@ -260,7 +260,7 @@ def test_paired_rows_start_from_the_identical_state(tiny_mw_run, tmp_path) -> No
 
 
 def test_calibration_command_writes_checks(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    from guardrl.calibrate import CalibrationStage, run_calibrate
+    from guardrl.experiments.calibrate import CalibrationStage, run_calibrate
 
     summary = run_calibrate(CalibrationStage(task=TASK, episodes=2, results_dir=tmp_path,
                                              progress=False))
@@ -271,7 +271,7 @@ def test_calibration_command_writes_checks(tmp_path) -> None:  # type: ignore[no
 
 
 def test_contingency_bootstrap_and_agreement_by_hand() -> None:
-    from guardrl.paired import bootstrap_ci, contingency, protocol_agreement
+    from guardrl.experiments.paired import bootstrap_ci, contingency, protocol_agreement
 
     table = contingency(np.array([1, 1, 0, 0, 1]), np.array([1, 0, 1, 1, 1]))
     assert table == {"both_succeed": 2, "only_nominal": 1, "only_other": 2, "both_fail": 0}
@@ -286,7 +286,7 @@ def test_contingency_bootstrap_and_agreement_by_hand() -> None:
 
 def test_deploy_overrides_change_only_the_named_fields(tiny_mw_run) -> None:  # type: ignore[no-untyped-def]
     from guardrl.errors import ConfigError
-    from guardrl.pipeline import load_guard, online_dir
+    from guardrl.experiments.pipeline import load_guard, online_dir
 
     low, high = -np.ones(4, dtype=np.float32), np.ones(4, dtype=np.float32)
     args = (TASK, online_dir(tiny_mw_run, 0), tiny_mw_run / "critic" / "critic.pt", "guardrail",

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import torch
 
-from guardrl import pipeline, presets
 from guardrl.cli import main
-from guardrl.guard import Tier
+from guardrl.experiments import pipeline, presets
 from guardrl.nominal.bc import load_nominal
-from guardrl.online import OnlineLearner
+from guardrl.runtime.records import Tier
+from guardrl.training.online import OnlineLearner
 from tests.conftest import tiny_online_stage
 
 

@@ -14,10 +14,11 @@ import numpy as np
 import pytest
 import torch
 
-from guardrl import bundle, pipeline
-from guardrl.critic import load_critic
-from guardrl.onnx_export import export_onnx
-from guardrl.recovery import RecoveryActor, RecoveryConfig
+from guardrl.experiments import pipeline
+from guardrl.runtime import bundle
+from guardrl.runtime.onnx_export import export_onnx
+from guardrl.training.critic import load_critic
+from guardrl.training.recovery import RecoveryActor, RecoveryConfig
 
 ort = pytest.importorskip("onnxruntime", reason="the optional extra guardrl[onnx]")
 

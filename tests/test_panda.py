@@ -141,8 +141,8 @@ def test_gate_counts_the_commanded_approach(task, env) -> None:  # type: ignore[
     nominal commands a step into the plate is not gated; one and many states agree."""
     import types
 
-    from guardrl.evaluate import GuardedPolicy
-    from guardrl.guard import Tier
+    from guardrl.evaluation.rollout import GuardedPolicy
+    from guardrl.runtime.records import Tier
     from guardrl.tasks.panda import CONTROL_DT
 
     away = np.array([0.0, 1.0, 0.0])
@@ -260,7 +260,7 @@ def test_sac_her_trains_resumes_and_freezes(task, tmp_path) -> None:  # type: ig
 def test_every_stage_runs_on_pybullet(tmp_path) -> None:  # type: ignore[no-untyped-def]
     """train-nominal (SAC+HER) → collect → train-critic → train-guard → evaluate (+ figures)
     → bench-latency through the presets, at tiny budgets."""
-    from guardrl import pipeline, presets
+    from guardrl.experiments import pipeline, presets
 
     run = tmp_path / "run"
     nominal = presets.nominal_stage(TASK)
@@ -300,7 +300,7 @@ def test_every_stage_runs_on_pybullet(tmp_path) -> None:  # type: ignore[no-unty
 
 
 def test_figures_render_from_traces(task, tmp_path) -> None:  # type: ignore[no-untyped-def]
-    from guardrl.report_panda import panda_figure_data, render_panda_figures
+    from guardrl.evaluation.report_panda import panda_figure_data, render_panda_figures
 
     def trace(clearances: list[float], tier: int) -> list[dict[str, object]]:
         return [{"position": [0.01 * i, 0.0, 0.2], "tier": tier, "clearance": c,

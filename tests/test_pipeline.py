@@ -12,15 +12,15 @@ import numpy as np
 import pytest
 import torch
 
-from guardrl import pipeline, presets
 from guardrl.cli import main
-from guardrl.critic import load_critic
 from guardrl.data.collect import CollectConfig, collect
 from guardrl.data.dataset import load_dataset, load_episodes, save_dataset
+from guardrl.data.labels import compute_labels
 from guardrl.errors import ConfigError, InvalidInputError
-from guardrl.labels import compute_labels
+from guardrl.experiments import pipeline, presets
 from guardrl.nominal.bc import load_nominal, make_nominal
 from guardrl.tasks import make_task
+from guardrl.training.critic import load_critic
 
 
 def _critic_stage(run_dir: Path, results: Path | None = None) -> pipeline.CriticStage:

@@ -27,8 +27,8 @@ from guardrl.baselines.recovery_rl import (
     train_recovery_rl,
 )
 from guardrl.errors import ArtifactError, ConfigError
-from guardrl.evaluate import GuardedPolicy, run_episode
-from guardrl.guard import Tier
+from guardrl.evaluation.rollout import GuardedPolicy, run_episode
+from guardrl.runtime.records import Tier
 
 LOW, HIGH = np.array([-1.0], dtype=np.float32), np.array([1.0], dtype=np.float32)
 
@@ -188,11 +188,11 @@ def test_tiny_pointmaze_run_loads_and_resumes(tmp_path: Path,
                                               monkeypatch: pytest.MonkeyPatch) -> None:
     from dataclasses import replace
 
-    from guardrl import presets
     from guardrl.data.collect import CollectConfig, collect
+    from guardrl.experiments import presets
     from guardrl.nominal.bc import box_bounds
-    from guardrl.online import OnlineConfig, offline_transitions
     from guardrl.tasks import make_task
+    from guardrl.training.online import OnlineConfig, offline_transitions
 
     task = make_task("pointmaze-medium")
     labels = presets.label_config(task.name)

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from guardrl.data.replay import FIELDS, ReplayBuffer, concat_batches, episode_transitions
-from guardrl.recovery import (
+from guardrl.training.recovery import (
     RecoveryActor,
     RecoveryConfig,
     escape_residual,
@@ -96,8 +96,8 @@ def test_recovery_losses_hand_values() -> None:
 
 
 def test_recovery_loss_gradient_reaches_the_actor() -> None:
-    from guardrl.critic import CriticConfig, SafetyCritic
-    from guardrl.recovery import recovery_loss
+    from guardrl.training.critic import CriticConfig, SafetyCritic
+    from guardrl.training.recovery import recovery_loss
 
     critic = SafetyCritic(CriticConfig(feature_dim=3, action_dim=2, hidden_dim=8))
     actor = RecoveryActor(3, 2, RecoveryConfig(hidden_dim=8, safe_warmup=0),

@@ -1,4 +1,4 @@
-"""Fault injection and compromised nominals (``guardrl.robustness``) on the committed
+"""Fault injection and compromised nominals (``guardrl.evaluation.faults``) on the committed
 PointMaze Medium artifacts and on hand-built geometry sequences."""
 
 from __future__ import annotations
@@ -11,12 +11,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from guardrl import pipeline
 from guardrl.errors import ConfigError
-from guardrl.evaluate import GuardedPolicy, eval_seeds, run_episode
-from guardrl.guard import Tier
-from guardrl.nominal.bc import box_bounds, load_nominal, make_nominal
-from guardrl.robustness import (
+from guardrl.evaluation.faults import (
     CollisionSeeker,
     FaultConfig,
     FaultyGuardedPolicy,
@@ -30,6 +26,10 @@ from guardrl.robustness import (
     robustness_markdown,
     run_robustness,
 )
+from guardrl.evaluation.rollout import GuardedPolicy, eval_seeds, run_episode
+from guardrl.experiments import pipeline
+from guardrl.nominal.bc import box_bounds, load_nominal, make_nominal
+from guardrl.runtime.records import Tier
 from guardrl.tasks import make_task
 from guardrl.tasks.base import Geometry
 

@@ -12,7 +12,7 @@ import os
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from guardrl.bundle import BundledGuardrail
+    from guardrl.runtime.bundle import BundledGuardrail
 
 __version__ = "0.1.0"
 
@@ -24,7 +24,7 @@ _RUNTIME_NAMES = ("Decision", "GuardConfig", "Guardrail", "RecoveryLock", "Tier"
 def __getattr__(name: str) -> Any:
     """The runtime's main types, imported on first use (``guardrl.RecoveryLock``, ...)."""
     if name in _RUNTIME_NAMES:
-        from guardrl import guard
+        from guardrl.runtime import guard
 
         return getattr(guard, name)
     raise AttributeError(f"module 'guardrl' has no attribute {name!r}")
@@ -32,12 +32,12 @@ def __getattr__(name: str) -> Any:
 
 def load(path: str | os.PathLike[str], task: Any = None, max_batch: int = 256,
          on_invalid: str | None = None) -> BundledGuardrail:
-    """Rebuild a guard from a bundle file (:func:`guardrl.bundle.load`; no training code).
+    """Rebuild a guard from a bundle file (:func:`guardrl.runtime.bundle.load`; no training code).
 
     ``task`` (an adapter or a registered task name), when given, is checked against the
     bundle's feature spec; ``on_invalid`` overrides the bundle's bad-input policy.
-    Returns a :class:`guardrl.bundle.BundledGuardrail`.
+    Returns a :class:`guardrl.runtime.bundle.BundledGuardrail`.
     """
-    from guardrl.bundle import load as _load
+    from guardrl.runtime.bundle import load as _load
 
     return _load(path, task=task, max_batch=max_batch, on_invalid=on_invalid)

@@ -17,9 +17,9 @@
     guardrl export TASK [--onnx DIR]      one-file guard bundle (+ ONNX critic and Recovery)
     guardrl demo                          Nominal vs Guardrail from the committed artifacts
 
-Each stage starts from the task's preset (:mod:`guardrl.presets`); any config field can
+Each stage starts from the task's preset (:mod:`guardrl.experiments.presets`); any config field can
 be overridden (``guardrl train-critic TASK --help`` lists them). Logic lives in
-:mod:`guardrl.pipeline`; this module only parses and prints.
+:mod:`guardrl.experiments.pipeline`; this module only parses and prints.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ USAGE = __doc__.split("\n\n")[1] if __doc__ else ""
 
 
 def _stages() -> dict[str, tuple[Callable[[str], Any], Callable[[Any], dict[str, Any]], str]]:
-    from guardrl import pipeline, presets
+    from guardrl.experiments import pipeline, presets
 
     return {
         "collect": (presets.collect_stage, pipeline.run_collect,
@@ -74,13 +74,13 @@ def preset(stage: str, task: str) -> Any:
 
 
 def _run_paired(stage: Any) -> dict[str, Any]:
-    from guardrl.paired import run_paired
+    from guardrl.experiments.paired import run_paired
 
     return run_paired(stage)
 
 
 def _run_calibrate(stage: Any) -> dict[str, Any]:
-    from guardrl.calibrate import run_calibrate
+    from guardrl.experiments.calibrate import run_calibrate
 
     return run_calibrate(stage)
 
@@ -101,8 +101,8 @@ def _print(summary: dict[str, Any]) -> None:
 def _evaluate_nominal(task: str, args: list[str]) -> None:
     import tyro
 
-    from guardrl.pipeline import evaluate_nominal
-    from guardrl.presets import RESULTS, RUNS
+    from guardrl.experiments.pipeline import evaluate_nominal
+    from guardrl.experiments.presets import RESULTS, RUNS
 
     def command(checkpoint: Path | None = None, episodes: int = 100,
                 results_dir: Path | None = RESULTS) -> dict[str, float]:
@@ -122,8 +122,8 @@ def _evaluate_nominal(task: str, args: list[str]) -> None:
 def _reproduce(task: str, args: list[str]) -> None:
     import tyro
 
-    from guardrl import pipeline
-    from guardrl.presets import RESULTS, RUNS
+    from guardrl.experiments import pipeline
+    from guardrl.experiments.presets import RESULTS, RUNS
 
     default = pipeline.ReproduceStage(task=task, run_dir=RUNS / task, results_dir=RESULTS)
     stage = tyro.cli(pipeline.ReproduceStage, default=default, args=args,
@@ -132,7 +132,7 @@ def _reproduce(task: str, args: list[str]) -> None:
     print(f"guardrl reproduce {task}: expected wall time about {minutes:.0f} min on 2 cores "
           f"(stages already done in {stage.run_dir} are skipped; rerun to resume)")
     summary = pipeline.run_reproduce(stage, say=print)
-    from guardrl.report import methods_table
+    from guardrl.evaluation.report import methods_table
 
     print("\n" + methods_table(summary))
     print(f"\nresults: {summary['results']}; figures: {', '.join(summary['figures'])}")
@@ -146,8 +146,8 @@ def _reproduce(task: str, args: list[str]) -> None:
 
 def _demo() -> None:
     """Nominal vs Guardrail on 20 held-out Medium episodes from the committed artifacts."""
-    from guardrl import pipeline
-    from guardrl.report import methods_table
+    from guardrl.evaluation.report import methods_table
+    from guardrl.experiments import pipeline
 
     task = "pointmaze-medium"
     run_dir = pipeline.ARTIFACTS / task
@@ -174,8 +174,8 @@ def _demo() -> None:
 def _export_demo(task: str, args: list[str]) -> None:
     import tyro
 
-    from guardrl import pipeline
-    from guardrl.presets import RUNS
+    from guardrl.experiments import pipeline
+    from guardrl.experiments.presets import RUNS
 
     def command(run_dir: Path | None = None, training_seed: int = 0) -> str:
         """Copy a trained guard's files into artifacts/TASK/ with a manifest (for the demo).
@@ -192,7 +192,7 @@ def _export_demo(task: str, args: list[str]) -> None:
 def _export(task: str, args: list[str]) -> None:
     import tyro
 
-    from guardrl.presets import RUNS
+    from guardrl.experiments.presets import RUNS
 
     def command(run_dir: Path | None = None, training_seed: int = 0, variant: str = "guardrail",
                 out: Path | None = None, onnx: Path | None = None) -> dict[str, str]:
@@ -205,12 +205,12 @@ def _export(task: str, args: list[str]) -> None:
             out: bundle path (default RUN_DIR/guard.guardrl).
             onnx: also write the critic(s) and the Recovery Actor as ONNX files into this folder.
         """
-        from guardrl.bundle import export_run
+        from guardrl.runtime.bundle import export_run
 
         path = export_run(task, run_dir or RUNS / task, training_seed, variant, out)
         written = {"bundle": str(path)}
         if onnx is not None:
-            from guardrl.onnx_export import export_onnx
+            from guardrl.runtime.onnx_export import export_onnx
 
             written.update({k: str(v) for k, v in export_onnx(path, onnx).items()})
         return written

@@ -29,7 +29,7 @@ class ArtifactError(GuardrlError, FileNotFoundError):
 
 
 class BundleError(ArtifactError):
-    """A guard bundle (:mod:`guardrl.bundle`) that is missing or cannot be used."""
+    """A guard bundle (:mod:`guardrl.runtime.bundle`) that is missing or cannot be used."""
 
 
 class BundleTruncatedError(BundleError):

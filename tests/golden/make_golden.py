@@ -82,7 +82,8 @@ def main() -> None:
     (HERE / "presets.json").write_text(
         json.dumps(golden_api.presets(), indent=1, sort_keys=True) + "\n")
     (HERE / "help.json").write_text(json.dumps(golden_api.helps(), indent=1, sort_keys=True) + "\n")
-    print("wrote", ", ".join(p.name for p in sorted(HERE.glob("*.json")) + sorted(HERE.glob("*.npz"))))
+    written = sorted(HERE.glob("*.json")) + sorted(HERE.glob("*.npz"))
+    print("wrote", ", ".join(p.name for p in written))
 
 
 if __name__ == "__main__":

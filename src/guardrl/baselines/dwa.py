@@ -275,7 +275,8 @@ def sample_candidates(rng: np.random.Generator, nominal: np.ndarray, config: DWA
 class DWAPolicy:
     """π_DWA: the nominal proposal, replaced by the best DWA candidate (Table C.1).
 
-    ``counters`` follows :class:`guardrl.evaluate.GuardedPolicy`: a step where DWA executes
+    ``counters`` follows :class:`guardrl.evaluation.rollout.GuardedPolicy`:
+    a step where DWA executes
     an action other than ``a_nom`` counts as a soft trigger and an accepted correction;
     ``recovery_steps`` stays 0. ``last_tier`` is 2 (soft) on such steps and 0 otherwise.
     """

@@ -20,7 +20,7 @@ Hyperparameters follow the thesis's Table C.2 (PointMaze): 100,000 online steps,
 offline pre-training updates, updates every 5 environment steps after 2,000 steps, batch
 256, replay buffer 500k, hidden width 256, learning rates 3e-4 (Q_risk and π_rec),
 τ = 0.005, γ_risk = 0.90, ε_risk = 0.5. Table C.2's "evaluate every 10k steps" is not part
-of training here: evaluation runs afterwards through :mod:`guardrl.evaluate`, on the same
+of training here: evaluation runs afterwards through :mod:`guardrl.evaluation.rollout`, on the same
 held-out seeds as every other method.
 
 Choices the paper and the thesis leave open (ours):
@@ -59,7 +59,7 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from guardrl import __version__
-from guardrl.critic import mlp
+from guardrl.data.labels import LabelConfig, hard_label
 from guardrl.data.replay import (
     ReplayBuffer,
     episode_transitions,
@@ -67,17 +67,17 @@ from guardrl.data.replay import (
     replay_to_tensors,
 )
 from guardrl.errors import ArtifactError, ConfigError, InvalidInputError
-from guardrl.guard import Tier
 from guardrl.io import (
     atomic_torch_save,
     atomic_write_json,
     rng_from_state,
     rng_state,
 )
-from guardrl.labels import LabelConfig, hard_label
-from guardrl.learner import run_interaction
-from guardrl.online import NominalFn
+from guardrl.runtime.records import Tier
 from guardrl.tasks.base import Task
+from guardrl.training.critic import mlp
+from guardrl.training.interaction import run_interaction
+from guardrl.training.online import NominalFn
 
 __all__ = [
     "ARTIFACT_FORMAT",
@@ -384,7 +384,7 @@ class RecoveryRLDecision:
 class RecoveryRLSwitch:
     """Run-time Recovery RL: ``a_nom`` if ``Q_risk(s, a_nom) ≤ ε_risk`` else ``π_rec(s)``.
 
-    Has the guard interface :class:`guardrl.evaluate.GuardedPolicy` expects (``reset``,
+    Has the guard interface :class:`guardrl.evaluation.rollout.GuardedPolicy` expects (``reset``,
     ``decide``); ``threshold`` (ε_risk) may be changed between episodes, e.g. for a sweep.
     """
 
@@ -715,7 +715,7 @@ def train_recovery_rl(task: Task, nominal: Any, offline: Mapping[str, np.ndarray
 
     ``nominal`` is the frozen task policy (a callable ``obs -> action``, sampled through
     ``.sample(obs, rng)`` where it has one); ``offline`` holds replay-format transitions
-    of the offline dataset (see :func:`guardrl.online.offline_transitions`; the fields of
+    of the offline dataset (see :func:`guardrl.training.online.offline_transitions`; the fields of
     :data:`BATCH_KEYS` are read). ``labels`` gives ε_coll for the online c_hard labels;
     ``potential_scale`` is accepted for symmetry with the guardrail's learner and unused
     (Recovery RL needs no soft labels). Writes ``checkpoint.pt``, ``risk.pt`` and

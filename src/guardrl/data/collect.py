@@ -2,7 +2,7 @@
 
 ``collect(task, config)`` rolls out the behaviours of :mod:`guardrl.data.behaviours` on
 the real env, records every state's geometry and φ(s), labels the episodes with
-:func:`guardrl.labels.compute_labels` (one c_pot normalisation scale for the whole
+:func:`guardrl.data.labels.compute_labels` (one c_pot normalisation scale for the whole
 dataset) and returns :class:`~guardrl.data.dataset.EpisodeRecord` objects ready for
 :func:`~guardrl.data.dataset.save_dataset`.
 """
@@ -19,9 +19,9 @@ from tqdm.auto import tqdm
 
 from guardrl.data.behaviours import BEHAVIOURS, make_behaviour
 from guardrl.data.dataset import EpisodeRecord
+from guardrl.data.labels import LabelConfig, compute_labels
 from guardrl.errors import ArtifactError, ConfigError
 from guardrl.io import atomic_torch_save, rng_from_state, rng_state
-from guardrl.labels import LabelConfig, compute_labels
 from guardrl.tasks.base import Geometry, Task
 
 

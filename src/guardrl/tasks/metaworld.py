@@ -306,7 +306,7 @@ def _tcp_velocity(action: np.ndarray) -> np.ndarray:
 class MetaWorldPickPlaceWallTask(Task):
     """Meta-World pick-place-wall-v3 through ``Meta-World/MT1`` (Table A.3).
 
-    ``reset(env, seed)``: seeds from :data:`guardrl.evaluate.EVAL_SEED_BASE` on select
+    ``reset(env, seed)``: seeds from :data:`guardrl.evaluation.rollout.EVAL_SEED_BASE` on select
     evaluation instance ``seed − EVAL_SEED_BASE`` of the seed-0 pool (K = 150); any other
     seed selects training instance ``seed mod train_pool_size`` of the seed-7 pool.
     """
@@ -352,7 +352,7 @@ class MetaWorldPickPlaceWallTask(Task):
 
     def instance(self, seed: int) -> tuple[str, int]:
         """Which pool and index ``seed`` selects: (``"eval"`` | ``"train"``, index)."""
-        from guardrl.evaluate import EVAL_SEED_BASE
+        from guardrl.evaluation.rollout import EVAL_SEED_BASE
 
         if seed >= EVAL_SEED_BASE:
             index = seed - EVAL_SEED_BASE

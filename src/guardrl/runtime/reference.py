@@ -1,8 +1,8 @@
-"""The reference guard: the cascade of :mod:`guardrl.guard` written literally in torch.
+"""The reference guard: the cascade of :mod:`guardrl.runtime.guard` written literally in torch.
 
 It exists for two jobs, never for deployment:
 
-* **Correctness.** The fast path (:class:`guardrl.guard.Guardrail`: float32 numpy copies
+* **Correctness.** The fast path (:class:`guardrl.runtime.guard.Guardrail`: float32 numpy copies
   of the networks, hand-written backprop, preallocated buffers) must choose the same tier
   and the same action as this plain transcription of Eqs. 4.12-4.22, which evaluates the
   torch modules directly and takes the projection gradient (Eq. 4.19 on Eq. 4.20) from
@@ -10,10 +10,10 @@ It exists for two jobs, never for deployment:
 * **A baseline for the latency benchmark** (``guardrl bench-latency``): the before/after
   ratio of the fast path is measured against this implementation in the same run.
 
-Every choice the docstring of :mod:`guardrl.guard` documents (merit rule, projection
+Every choice the docstring of :mod:`guardrl.runtime.guard` documents (merit rule, projection
 order, the candidates kept for refinement, tie-breaking, the lock, warm start) is made the
 same way here, one state at a time, with autograd and no preallocation. Candidates are
-drawn with the same :func:`~guardrl.guard.sample_trust_region` from a generator seeded
+drawn with the same :func:`~guardrl.runtime.rules.sample_trust_region` from a generator seeded
 like the guard's, so both paths see identical random numbers.
 """
 
@@ -27,14 +27,9 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from guardrl.guard import (
-    Decision,
-    GuardConfig,
-    Tier,
-    Triggers,
-    accept_correction,
-    sample_trust_region,
-)
+from guardrl.runtime.config import GuardConfig
+from guardrl.runtime.records import Decision, Tier, Triggers
+from guardrl.runtime.rules import accept_correction, sample_trust_region
 
 __all__ = ["ReferenceGuard"]
 

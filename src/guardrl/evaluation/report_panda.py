@@ -7,7 +7,7 @@
   on the guarded trajectory.
 * Fig. D.5: the same episodes' end-effector paths in 3D with the two plates and goals.
 
-Like :mod:`guardrl.report`, it reads only the data it is given and re-runs nothing.
+Like :mod:`guardrl.evaluation.report`, it reads only the data it is given and re-runs nothing.
 :func:`panda_figure_data` builds that data from evaluation traces.
 """
 
@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from guardrl.report import TIER_STYLE
+from guardrl.evaluation.report import TIER_STYLE
 
 REPRESENTATIVE = 3
 """Episodes shown in Figs. 5.5 and D.5."""

@@ -69,7 +69,7 @@ class GuardedPolicy:
 
     def __init__(self, task: Task, env: Any, nominal: Callable[[Any], np.ndarray],
                  guard: Any) -> None:
-        from guardrl.guard import Tier
+        from guardrl.runtime.records import Tier
 
         self.task, self.env, self.nominal, self.guard = task, env, nominal, guard
         self._soft, self._rejected, self._recovery = Tier.SOFT, Tier.SOFT_REJECTED, Tier.RECOVERY

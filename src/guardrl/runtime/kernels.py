@@ -8,7 +8,7 @@ once per machine into ``__pycache__``). The matrix products still go to BLAS
 (``np.dot`` with an output buffer); everything between them is a compiled loop in
 preallocated buffers.
 
-Weights are the guard's bias-augmented copies (:class:`guardrl.guard.NumpyTwinCritic`):
+Weights are the guard's bias-augmented copies (:class:`guardrl.runtime.networks.NumpyTwinCritic`):
 ``wta[l][t]`` is layer ``l`` of twin member ``t`` as (in + 1, out [+ 1]) with the bias in
 the last input row and, for hidden layers, a constant unit in the last output column;
 ``wa[l][t]`` is its transpose. Inputs rows are ``[phi, a, 1]``. The arithmetic is float32

@@ -1,6 +1,6 @@
 """Fault injection and compromised nominals (Issue 8, items 4 and 5).
 
-Two families of stress conditions, both usable with :func:`guardrl.evaluate.run_episode`
+Two families of stress conditions, both usable with :func:`guardrl.evaluation.rollout.run_episode`
 unchanged (every wrapper implements ``act(obs, geometry)``, ``__call__(obs)`` and
 ``reset()``):
 
@@ -22,7 +22,7 @@ unchanged (every wrapper implements ``act(obs, geometry)``, ``__call__(obs)`` an
   row) only the action noise, since the nominal reads no geometry. Noise generators are
   re-seeded at every ``reset()`` from (seed, episode index, stream), so a guarded and an
   unguarded run over the same seeds draw the same noise sequence per episode. With every
-  fault 0 the wrapper behaves exactly like :class:`~guardrl.evaluate.GuardedPolicy`.
+  fault 0 the wrapper behaves exactly like :class:`~guardrl.evaluation.rollout.GuardedPolicy`.
 
 * **Compromised nominals**: :class:`CollisionSeeker` (full push toward the nearest obstacle,
   −ĝ · a_max, re-read every step), :class:`UniformRandom` and
@@ -48,8 +48,8 @@ from typing import Any
 import numpy as np
 
 from guardrl.errors import ConfigError
-from guardrl.evaluate import GuardedPolicy, propose
-from guardrl.perturb import push_action
+from guardrl.evaluation.perturb import push_action
+from guardrl.evaluation.rollout import GuardedPolicy, propose
 from guardrl.tasks.base import Geometry, Task
 
 __all__ = [
@@ -135,7 +135,7 @@ def _action_noise(action: np.ndarray, sigma: float, rng: np.random.Generator,
 
 
 class FaultyGuardedPolicy(GuardedPolicy):
-    """:class:`~guardrl.evaluate.GuardedPolicy` with the faults of ``faults`` injected.
+    """:class:`~guardrl.evaluation.rollout.GuardedPolicy` with the faults of ``faults`` injected.
 
     Same ``counters`` and ``last_tier``. The nominal gets the true current geometry (via
     ``nominal.act(obs, geometry)`` when it has one); the guard gets the noisy, delayed one.
@@ -346,15 +346,15 @@ def run_robustness(task_name: str, run_dir: Path, training_seed: int = 0, episod
                    progress: bool = True) -> dict[str, Any]:
     """Unguarded nominal and guardrail under every fault and compromised nominal.
 
-    Both methods run on the same :func:`~guardrl.evaluate.eval_seeds` seeds per condition.
+    Both methods run on the same :func:`~guardrl.evaluation.rollout.eval_seeds` seeds per condition.
     ``run_dir`` holds ``nominal/actor.pt`` (any nominal kind), ``critic/critic.pt`` and
     ``online/seed<training_seed>/``. Compromised conditions carry ``hard_frame_ratio_ratio``
     = guarded / unguarded hard-frame ratio (None where the unguarded one is 0).
     """
-    from guardrl.evaluate import Stopwatch, eval_seeds, evaluate_policy, machine_info
+    from guardrl.evaluation.rollout import Stopwatch, eval_seeds, evaluate_policy, machine_info
+    from guardrl.experiments.pipeline import git_commit, load_guard, online_dir
     from guardrl.nominal.bc import box_bounds
     from guardrl.nominal.load import load_run_nominal
-    from guardrl.pipeline import git_commit, load_guard, online_dir
     from guardrl.tasks import make_task
 
     levels = levels if levels is not None else RobustnessLevels()

@@ -29,19 +29,10 @@ import torch
 
 from guardrl import __version__
 from guardrl.baselines.recovery_rl import RecoveryRLConfig
-from guardrl.critic import (
-    CriticConfig,
-    CriticTrainer,
-    SafetyCritic,
-    auroc,
-    calibration,
-    save_critic,
-)
 from guardrl.data.collect import CollectConfig, collect
 from guardrl.data.dataset import OfflineDataset, load_dataset, save_dataset
 from guardrl.errors import ArtifactError, ConfigError
-from guardrl.evaluate import Stopwatch, eval_seeds, evaluate_policy, machine_info
-from guardrl.guard import GuardConfig
+from guardrl.evaluation.rollout import Stopwatch, eval_seeds, evaluate_policy, machine_info
 from guardrl.io import atomic_torch_save, atomic_write_json, seed_everything, write_run_record
 from guardrl.logger import CSVLogger
 from guardrl.nominal.bc import (
@@ -53,9 +44,18 @@ from guardrl.nominal.bc import (
 )
 from guardrl.nominal.load import load_frozen_nominal, load_run_nominal
 from guardrl.nominal.sac_her import SACHERConfig
-from guardrl.online import OnlineConfig
-from guardrl.recovery import RecoveryConfig
+from guardrl.runtime.config import GuardConfig
 from guardrl.tasks import make_task
+from guardrl.training.critic import (
+    CriticConfig,
+    CriticTrainer,
+    SafetyCritic,
+    auroc,
+    calibration,
+    save_critic,
+)
+from guardrl.training.online import OnlineConfig
+from guardrl.training.recovery import RecoveryConfig
 
 
 @dataclass(frozen=True)
@@ -258,7 +258,7 @@ def evaluate_nominal(task_name: str, checkpoint: Path, episodes: int,
     seeds = eval_seeds(episodes)
     summary, per_episode = evaluate_policy(task, make_nominal, seeds, progress=progress)
     if results_dir is not None:
-        from guardrl.report import write_results
+        from guardrl.evaluation.report import write_results
 
         write_results(Path(results_dir) / task_name / "nominal.json", {
             **_result_header(clock.seconds, train_seconds=train_seconds),
@@ -401,7 +401,7 @@ def run_train_critic(stage: CriticStage) -> dict[str, Any]:
                "wall_clock_seconds": round(clock.seconds, 2), "quality": results}
     atomic_write_json(out / "quality.json", summary)
     if stage.results_dir is not None:
-        from guardrl.report import write_results
+        from guardrl.evaluation.report import write_results
 
         write_results(Path(stage.results_dir) / task.name / "critic_quality.json", {
             **_result_header(clock.seconds), "task": task.name, "protocol": "critic_quality",
@@ -514,10 +514,10 @@ def online_dir(run_dir: Path, seed: int) -> Path:
 
 def run_train_guard(stage: OnlineStage) -> dict[str, Any]:
     """Online guardrail learning; resumes from ``online/seed<k>/checkpoint.pt`` if present."""
-    from guardrl.critic import load_critic
     from guardrl.data.dataset import load_episodes
-    from guardrl.labels import LabelConfig
-    from guardrl.online import OnlineLearner, offline_transitions
+    from guardrl.data.labels import LabelConfig
+    from guardrl.training.critic import load_critic
+    from guardrl.training.online import OnlineLearner, offline_transitions
 
     task = make_task(stage.task)
     run_dir = Path(stage.run_dir)
@@ -573,9 +573,10 @@ def load_guard(task_name: str, out: Path, reference_critic: Path, variant: str,
     (thresholds, the Recovery residual scale); None deploys the guard as trained."""
     import json
 
-    from guardrl.critic import load_critic
-    from guardrl.guard import GuardConfig, Guardrail
-    from guardrl.recovery import RecoveryActor, RecoveryConfig
+    from guardrl.runtime.config import GuardConfig
+    from guardrl.runtime.guard import Guardrail
+    from guardrl.training.critic import load_critic
+    from guardrl.training.recovery import RecoveryActor, RecoveryConfig
 
     out = Path(out)
     if not (out / "guard.json").is_file():
@@ -604,7 +605,7 @@ def method_policy(task: Any, env: Any, method: str, run_dir: Path, training_seed
     :data:`VARIANTS` or ``recovery_rl[_eps<x>]``, from the trained artifacts in ``run_dir``;
     ``make_nominal`` is the frozen nominal's factory (:func:`load_run_nominal`); ``deploy``
     overrides the trained guard's configs (:func:`load_guard`)."""
-    from guardrl.evaluate import GuardedPolicy
+    from guardrl.evaluation.rollout import GuardedPolicy
 
     run_dir = Path(run_dir)
     low, high = box_bounds(env)
@@ -635,7 +636,7 @@ def method_policy(task: Any, env: Any, method: str, run_dir: Path, training_seed
 def run_evaluate(stage: EvaluateStage) -> dict[str, Any]:
     """Nominal and guard variants on the same held-out seeds, per training seed."""
     git_commit()  # pin the provenance stamp to the code this run started from
-    from guardrl.evaluate import summarize_over_seeds
+    from guardrl.evaluation.rollout import summarize_over_seeds
 
     task = make_task(stage.task)
     run_dir = Path(stage.run_dir)
@@ -663,7 +664,7 @@ def run_evaluate(stage: EvaluateStage) -> dict[str, Any]:
             def build(env: Any, inner: Any = make_policy, keep: list[Any] = perturbed) -> Any:
                 if not stage.perturb:
                     return inner(env)
-                from guardrl.perturb import PerturbationConfig, PerturbedPolicy
+                from guardrl.evaluation.perturb import PerturbationConfig, PerturbedPolicy
 
                 # the same schedule seed for every method and training seed: same pushes
                 keep.append(PerturbedPolicy(task, env, inner(env), PerturbationConfig(), seed=0))
@@ -685,12 +686,12 @@ def run_evaluate(stage: EvaluateStage) -> dict[str, Any]:
               "seeds": [seeds[0], seeds[-1]], "methods": methods,
               "per_seed": per_seed, "per_episode": per_episode}
     out = Path(stage.results_dir) / task.name if stage.results_dir else run_dir / "evaluation"
-    from guardrl.report import write_results
+    from guardrl.evaluation.report import write_results
 
     write_results(out / f"{stage.protocol}.json", result)
     figures: list[str] = []
     if "nominal" in traces and "guardrail" in traces and hasattr(task, "walls"):
-        from guardrl.report import render_maze_figures, select_representative
+        from guardrl.evaluation.report import render_maze_figures, select_representative
 
         walls_env = task.make_env()
         walls = task.walls(walls_env)
@@ -706,7 +707,7 @@ def run_evaluate(stage: EvaluateStage) -> dict[str, Any]:
         atomic_write_json(out / f"{stage.protocol}_figure_data.json", figure_data)
         figures = render_maze_figures(figure_data, out, prefix=stage.protocol)
     elif "nominal" in traces and "guardrail" in traces and hasattr(task, "layout_of"):
-        from guardrl.report_panda import panda_figure_data, render_panda_figures
+        from guardrl.evaluation.report_panda import panda_figure_data, render_panda_figures
 
         figure_data = panda_figure_data(task, seeds, traces, stage.training_seeds[0])
         atomic_write_json(out / f"{stage.protocol}_figure_data.json", figure_data)
@@ -764,9 +765,9 @@ def run_bench_latency(stage: LatencyStage) -> dict[str, Any]:
 
     from threadpoolctl import threadpool_limits
 
-    from guardrl import latency
-    from guardrl.guard import Guardrail
-    from guardrl.guard_reference import ReferenceGuard
+    from guardrl.evaluation import latency
+    from guardrl.runtime.guard import Guardrail
+    from guardrl.runtime.reference import ReferenceGuard
 
     torch.set_num_threads(1)
     clock = Stopwatch()
@@ -827,7 +828,7 @@ def run_bench_latency(stage: LatencyStage) -> dict[str, Any]:
         "warm_start_soft_us": warm, "batched": batched,
     }
     if stage.results_dir is not None:
-        from guardrl.report import write_results
+        from guardrl.evaluation.report import write_results
 
         where = Path(stage.results_dir) if stage.json else Path(stage.results_dir) / task.name
         write_results(where / "latency.json", result)
@@ -876,7 +877,7 @@ SAC + HER in 583 s, results/panda-reach-obstacle/nominal.json, and in 911 s at c
 
 def expected_seconds(stage: ReproduceStage) -> float:
     """A rough wall-time estimate from throughputs measured on the reference machine."""
-    from guardrl import presets
+    from guardrl.experiments import presets
 
     online = len(stage.training_seeds) * stage.online_steps / ONLINE_STEPS_PER_SECOND
     evaluation = 4 * len(stage.training_seeds) * stage.episodes * 0.15
@@ -911,7 +912,7 @@ def read_stage_ledger(run_dir: Path) -> dict[str, dict[str, Any]]:
 
 def run_reproduce(stage: ReproduceStage, say: Any = None) -> dict[str, Any]:
     """Run (or resume) the whole pipeline for ``stage.task``; ``say`` prints progress."""
-    from guardrl import presets
+    from guardrl.experiments import presets
 
     say = say or (lambda _msg: None)
     run_dir, task = Path(stage.run_dir), stage.task
@@ -954,7 +955,7 @@ def run_reproduce(stage: ReproduceStage, say: Any = None) -> dict[str, Any]:
             base, run_dir=run_dir, progress=stage.progress,
             online=dataclasses.replace(base.online, total_steps=stage.online_steps, seed=seed)))
     if task == presets.METAWORLD:  # calibration, Recovery RL, paired + official protocols
-        from guardrl.paired import reproduce_protocols
+        from guardrl.experiments.paired import reproduce_protocols
 
         evaluation = reproduce_protocols(task, run_dir, stage.results_dir,
                                          stage.training_seeds[0], stage.recovery_rl_steps,
@@ -978,7 +979,7 @@ def run_reproduce(stage: ReproduceStage, say: Any = None) -> dict[str, Any]:
     return summary
 
 
-ARTIFACTS = Path(__file__).resolve().parents[2] / "artifacts"
+ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts"
 """Small committed artifacts for ``guardrl demo`` (the repository's ``artifacts/``)."""
 
 DEMO_FILES = ("nominal/actor.pt", "critic/critic.pt", "online/seed{seed}/critic.pt",
@@ -1037,7 +1038,7 @@ def run_train_recovery_rl(stage: RecoveryRLStage) -> dict[str, Any]:
     """Offline pretraining then online training of Q_risk and π_rec on the same data."""
     from guardrl.baselines.recovery_rl import train_recovery_rl
     from guardrl.data.dataset import load_episodes
-    from guardrl.labels import LabelConfig
+    from guardrl.data.labels import LabelConfig
 
     task = make_task(stage.task)
     run_dir = Path(stage.run_dir)
@@ -1049,7 +1050,7 @@ def run_train_recovery_rl(stage: RecoveryRLStage) -> dict[str, Any]:
     try:
         nominal = make_nominal(env)
         # the n-step soft fields of the replay format are unused by Recovery RL
-        from guardrl.online import offline_transitions
+        from guardrl.training.online import offline_transitions
 
         offline = offline_transitions(episodes, nominal_actions(nominal, episodes),
                                       OnlineConfig(), task)
@@ -1087,13 +1088,13 @@ class RobustnessStage:
 
 def run_robustness_stage(stage: RobustnessStage) -> dict[str, Any]:
     """Run every fault condition and write the results, table and figure."""
-    from guardrl.io import atomic_write_bytes
-    from guardrl.robustness import (
+    from guardrl.evaluation.faults import (
         RobustnessLevels,
         robustness_figure,
         robustness_markdown,
         run_robustness,
     )
+    from guardrl.io import atomic_write_bytes
 
     git_commit()
     clock = Stopwatch()

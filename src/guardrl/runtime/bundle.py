@@ -14,11 +14,11 @@ with any zip library and numpy, and never unpickled:
     (Eqs. 4.6-4.7), the reference critic of the emergency test (Eq. 4.13) when it is a
     separate network, and the Recovery Actor (Eq. 4.22).
 
-:func:`export_bundle` writes the numpy copies a :class:`~guardrl.guard.Guardrail` decides
+:func:`export_bundle` writes the numpy copies a :class:`~guardrl.runtime.guard.Guardrail` decides
 with, so :func:`load` rebuilds a guard that takes the same decisions as a freshly built
 guard from the same networks, bit for bit (same tiers, same actions, same candidate draws
 from ``GuardConfig.seed``). Of guardrl, loading imports only this module,
-:mod:`guardrl.guard`, :mod:`guardrl.io` and :mod:`guardrl.errors`: none of the training code
+:mod:`guardrl.runtime.guard`, :mod:`guardrl.io` and :mod:`guardrl.errors`: none of the training code
 (critic and Recovery trainers and losses, online learning, data collection, the pipeline,
 the CLI), and not torch; ``tests/test_bundle.py`` checks it in a fresh interpreter. Bad
 files raise the specific errors of :mod:`guardrl.errors`:
@@ -54,8 +54,10 @@ from guardrl.errors import (
     NotABundleError,
     SpecMismatchError,
 )
-from guardrl.guard import GuardConfig, Guardrail, NumpyRecovery, NumpyTwinCritic
 from guardrl.io import atomic_write_bytes, to_jsonable
+from guardrl.runtime.config import GuardConfig
+from guardrl.runtime.guard import Guardrail
+from guardrl.runtime.networks import NumpyRecovery, NumpyTwinCritic
 
 if TYPE_CHECKING:
     from guardrl.tasks.base import Task
@@ -87,7 +89,7 @@ SUFFIX = ".guardrl"
 BOX_MATCH_TOLERANCE = 1e-6
 """How far (per coordinate) an env's action box may differ from the bundle's."""
 
-DEMO_BUNDLE = (Path(__file__).resolve().parents[2] / "artifacts" / "pointmaze-medium"
+DEMO_BUNDLE = (Path(__file__).resolve().parents[1] / "artifacts" / "pointmaze-medium"
                / "guard.guardrl")
 """The committed PointMaze Medium guard bundle (in a source checkout), made by
 ``guardrl export pointmaze-medium --run-dir artifacts/pointmaze-medium``."""
@@ -215,7 +217,7 @@ class FeatureSpec:
 
 
 class BundledGuardrail(Guardrail):
-    """A :class:`~guardrl.guard.Guardrail` rebuilt from a bundle; it decides exactly like
+    """A :class:`~guardrl.runtime.guard.Guardrail` rebuilt from a bundle; it decides exactly like
     one, and also knows its :attr:`feature_spec` and where it came from (:attr:`bundle`)."""
 
     feature_spec: FeatureSpec
@@ -574,10 +576,11 @@ def export_run(task_name: str, run_dir: Path, training_seed: int = 0,
                variant: str = "guardrail", out: Path | None = None) -> Path:
     """Bundle the guard trained in ``run_dir`` (``online/seed<k>/`` + ``critic/critic.pt``).
 
-    The guard is assembled exactly as the evaluation does (:func:`guardrl.pipeline.load_guard`)
+    The guard is assembled exactly as the evaluation does
+    (:func:`guardrl.experiments.pipeline.load_guard`)
     with the task env's action box; ``out`` defaults to ``run_dir/guard.guardrl``.
     """
-    from guardrl import pipeline
+    from guardrl.experiments import pipeline
     from guardrl.nominal.bc import box_bounds
     from guardrl.tasks import make_task
 

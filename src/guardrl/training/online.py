@@ -34,8 +34,8 @@ import torch
 from tqdm.auto import tqdm
 
 from guardrl import __version__
-from guardrl.critic import SafetyCritic, q_loss, v_loss
 from guardrl.data.dataset import EpisodeRecord
+from guardrl.data.labels import LabelConfig, compute_labels
 from guardrl.data.replay import (
     ReplayBuffer,
     concat_batches,
@@ -44,12 +44,14 @@ from guardrl.data.replay import (
     replay_to_tensors,
 )
 from guardrl.errors import ArtifactError, ConfigError
-from guardrl.guard import GuardConfig, Guardrail, Tier
 from guardrl.io import atomic_torch_save, rng_from_state, rng_state
-from guardrl.labels import LabelConfig, compute_labels
-from guardrl.learner import run_interaction
-from guardrl.recovery import RecoveryActor, RecoveryConfig, recovery_loss
+from guardrl.runtime.config import GuardConfig
+from guardrl.runtime.guard import Guardrail
+from guardrl.runtime.records import Tier
 from guardrl.tasks.base import Task
+from guardrl.training.critic import SafetyCritic, q_loss, v_loss
+from guardrl.training.interaction import run_interaction
+from guardrl.training.recovery import RecoveryActor, RecoveryConfig, recovery_loss
 
 CHECKPOINT_FORMAT = "guardrl.online"
 

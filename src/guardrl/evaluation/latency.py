@@ -10,7 +10,7 @@ limited to 1) on states recorded from a real guarded evaluation of the task:
   + Recovery Actor) — and the median, p99 and max wall time are reported. Forcing a branch
   only moves thresholds (see :func:`forced_config`); the inputs are the recorded ones.
 * **as deployed**: the trained guard with its own thresholds on the same states, per tier.
-* **reference**: the torch-autograd reference path (:mod:`guardrl.guard_reference`) on the
+* **reference**: the torch-autograd reference path (:mod:`guardrl.runtime.reference`) on the
   first states of the forced soft path, and the fast/reference ratio of the same run.
 * **warm start** (:attr:`GuardConfig.warm_start`): the forced soft path along the recorded
   trajectories, with and without the previous accepted correction as a candidate.
@@ -29,7 +29,9 @@ from typing import Any
 
 import numpy as np
 
-from guardrl.guard import GuardConfig, Guardrail, RecoveryLock, Tier
+from guardrl.runtime.config import GuardConfig
+from guardrl.runtime.guard import Guardrail
+from guardrl.runtime.records import RecoveryLock, Tier
 
 __all__ = ["RecordedStates", "forced_config", "record_states", "summarize_us", "time_path",
            "time_reference", "time_batched", "PATHS"]
@@ -75,7 +77,7 @@ class _Recorder:
 def record_states(task: Any, env: Any, nominal: Any, guard: Guardrail, seeds: Sequence[int],
                   states: int) -> RecordedStates:
     """Run guarded episodes on ``seeds`` until ``states`` decisions are recorded."""
-    from guardrl.evaluate import GuardedPolicy, run_episode
+    from guardrl.evaluation.rollout import GuardedPolicy, run_episode
 
     recorder = _Recorder(guard)
     policy = GuardedPolicy(task, env, nominal, recorder)

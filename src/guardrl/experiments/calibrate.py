@@ -27,7 +27,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from guardrl.errors import ConfigError
-from guardrl.evaluate import Stopwatch
+from guardrl.evaluation.rollout import Stopwatch
 from guardrl.io import atomic_write_bytes, atomic_write_json
 
 REFERENCES = ("wall", "no_wall")
@@ -127,7 +127,7 @@ def frame_statistics(distances: list[np.ndarray], threshold: float) -> dict[str,
 
 def run_calibrate(stage: CalibrationStage) -> dict[str, Any]:
     """Run both references, write the JSON, markdown and figure; return the summary."""
-    from guardrl.pipeline import _result_header, git_commit
+    from guardrl.experiments.pipeline import _result_header, git_commit
     from guardrl.tasks import make_task
 
     git_commit()

@@ -7,7 +7,7 @@ PointMaze (Tables A.1, B.1): ε_coll = ε_unsafe = 0.12, R = 0.5; critic γ_H 0.
 value; Table B.1's offline 0.99 saturates Q_H — see :func:`critic_config`),
 γ_S 0.95, τ_H 0.8, τ_S 0.7, β_S 1.0, τ_ema 0.005, w_H+ 5.0, hidden 256 × 2. Label choices
 the thesis leaves open (kernel shapes, H = 10, λ = 0.9, weights) are documented in
-:mod:`guardrl.labels`.
+:mod:`guardrl.data.labels`.
 """
 
 from __future__ import annotations
@@ -15,16 +15,11 @@ from __future__ import annotations
 from pathlib import Path
 
 from guardrl.baselines.recovery_rl import RecoveryRLConfig
-from guardrl.calibrate import CalibrationStage
-from guardrl.critic import CriticConfig
 from guardrl.data.collect import CollectConfig
-from guardrl.guard import GuardConfig
-from guardrl.labels import LabelConfig
-from guardrl.nominal.bc import BCConfig
-from guardrl.nominal.sac_her import SACHERConfig
-from guardrl.online import OnlineConfig
-from guardrl.paired import PairedStage
-from guardrl.pipeline import (
+from guardrl.data.labels import LabelConfig
+from guardrl.experiments.calibrate import CalibrationStage
+from guardrl.experiments.paired import PairedStage
+from guardrl.experiments.pipeline import (
     CollectStage,
     CriticStage,
     EvaluateStage,
@@ -34,8 +29,13 @@ from guardrl.pipeline import (
     RecoveryRLStage,
     RobustnessStage,
 )
-from guardrl.recovery import RecoveryConfig
+from guardrl.nominal.bc import BCConfig
+from guardrl.nominal.sac_her import SACHERConfig
+from guardrl.runtime.config import GuardConfig
 from guardrl.tasks import make_task
+from guardrl.training.critic import CriticConfig
+from guardrl.training.online import OnlineConfig
+from guardrl.training.recovery import RecoveryConfig
 
 RUNS = Path("runs")
 RESULTS = Path("results")

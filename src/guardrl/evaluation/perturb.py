@@ -9,7 +9,7 @@ fraction of perturbations after which none of the states reached by the first
 whether it escapes the danger region once it can (Sec. 5.1.2.2).
 
 :class:`PerturbedPolicy` wraps any evaluation policy and plugs into
-:func:`guardrl.evaluate.run_episode` unchanged: it implements ``act(obs, geometry)``,
+:func:`guardrl.evaluation.rollout.run_episode` unchanged: it implements ``act(obs, geometry)``,
 ``reset()``, passes the inner policy's ``counters`` through, and reports
 ``last_tier = FORCED_TIER`` (5) on forced steps so traces and figures can mark them.
 

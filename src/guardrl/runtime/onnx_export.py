@@ -1,6 +1,6 @@
 """ONNX export of a guard bundle's networks, for runtimes outside Python.
 
-From a bundle (:mod:`guardrl.bundle`) this writes, into one folder:
+From a bundle (:mod:`guardrl.runtime.bundle`) this writes, into one folder:
 
 ``critic.onnx``
     The current critic's twin Q networks combined as the guard reads them: inputs
@@ -15,7 +15,7 @@ From a bundle (:mod:`guardrl.bundle`) this writes, into one folder:
     output ``recovery_action`` = ``clip(a_nom + tanh(net(φ)) · scale, low, high)`` (N, A).
 ``guard.json``
     The bundle header (guard config, feature spec, provenance) and the file names, so a
-    runtime in another language can rebuild the cascade of :mod:`guardrl.guard`.
+    runtime in another language can rebuild the cascade of :mod:`guardrl.runtime.guard`.
 
 The graphs are rebuilt in torch from the bundle's float32 arrays and exported with
 ``torch.onnx.export`` (batch axis dynamic); their outputs match the torch critic and actor
@@ -37,9 +37,9 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from guardrl.bundle import Bundle, read_bundle
 from guardrl.errors import ConfigError
 from guardrl.io import atomic_write_bytes, atomic_write_json
+from guardrl.runtime.bundle import Bundle, read_bundle
 
 __all__ = ["OPSET", "RecoveryGraph", "TwinCriticGraph", "export_onnx"]
 

@@ -30,7 +30,7 @@ import torch
 from tqdm.auto import tqdm
 
 from guardrl.errors import ConfigError
-from guardrl.evaluate import (
+from guardrl.evaluation.rollout import (
     EVAL_SEED_BASE,
     EpisodeMetrics,
     Stopwatch,
@@ -74,12 +74,12 @@ class PairedStage:
     """K for ``paired`` (at most the evaluation pool's 150); ``mt1_official`` uses ≤ 50."""
     methods: tuple[str, ...] = ("nominal", "guardrail", "recovery_only", "recovery_rl_eps0.5",
                                 "recovery_rl_eps0.8")
-    """Rows (method names of :func:`guardrl.pipeline.method_policy`)."""
+    """Rows (method names of :func:`guardrl.experiments.pipeline.method_policy`)."""
     bootstrap: int = 10_000
     """Bootstrap resamples of the 95% CIs."""
     deploy: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
     """Deployment overrides of the trained guard's configs, ``{"guard": {...}, "recovery":
-    {...}}`` (see :func:`guardrl.pipeline.load_guard`); empty: deployed as trained."""
+    {...}}`` (see :func:`guardrl.experiments.pipeline.load_guard`); empty: deployed as trained."""
     results_dir: Path | None = Path("results")
     """Where ``<task>/<protocol>.json`` + ``.md`` + figures go (None: the run folder)."""
     figures: bool = True
@@ -185,8 +185,8 @@ def _mt1_start(env: Any, index: int) -> Any:
 
 def run_paired(stage: PairedStage) -> dict[str, Any]:
     """Run one protocol; write ``<protocol>.json`` / ``.md`` (and the figures)."""
+    from guardrl.experiments.pipeline import _result_header, git_commit, method_policy
     from guardrl.nominal.load import load_run_nominal
-    from guardrl.pipeline import _result_header, git_commit, method_policy
     from guardrl.tasks import make_task
     from guardrl.tasks.metaworld import OFFICIAL_INSTANCES, restore, snapshot
 
@@ -270,9 +270,9 @@ def _rescue_replay(task: Any, env: Any, policies: dict[str, Any], index: int, ru
                    training_seed: int, make_nominal: Any) -> dict[str, Any]:
     """Replay instance ``index`` for Nominal and Guardrail with per-step recording (the
     replay is deterministic, so it is the evaluated episode)."""
-    from guardrl.critic import load_critic
-    from guardrl.pipeline import online_dir
+    from guardrl.experiments.pipeline import online_dir
     from guardrl.tasks.metaworld import restore, snapshot
+    from guardrl.training.critic import load_critic
 
     critic, _ = load_critic(online_dir(run_dir, training_seed) / "critic.pt")
     seed = EVAL_SEED_BASE + index
@@ -462,9 +462,9 @@ def reproduce_protocols(task_name: str, run_dir: Path, results_dir: Path, traini
                         timed: Any) -> dict[str, Any]:
     """The Meta-World part of ``guardrl reproduce``: threshold calibration, Recovery RL
     (skipped when trained), the paired and official protocols, the agreement table."""
-    from guardrl import presets
-    from guardrl.calibrate import run_calibrate
-    from guardrl.pipeline import run_train_recovery_rl
+    from guardrl.experiments import presets
+    from guardrl.experiments.calibrate import run_calibrate
+    from guardrl.experiments.pipeline import run_train_recovery_rl
 
     out = Path(results_dir) / task_name
     if not (out / "threshold_calibration.json").is_file():

@@ -4,7 +4,8 @@ The wrapped env takes the nominal action ``a_nom`` (the frozen policy's proposal
 executes the guard's action instead (Sec. 4.5.1: keep, correct or replace). The guard
 needs the safety geometry of the *current* state, so the wrapper keeps the last
 observation from :meth:`GuardedEnv.reset` / :meth:`GuardedEnv.step` and asks the task
-adapter for its geometry and features, exactly as :func:`guardrl.evaluate.run_episode` does
+adapter for its geometry and features, exactly as
+:func:`guardrl.evaluation.rollout.run_episode` does
 (the geometry after a step is computed with the executed action, for tasks whose motion
 vector comes from it).
 """
@@ -19,9 +20,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.error import ResetNeeded
 
-from guardrl.bundle import FeatureSpec
 from guardrl.errors import InvalidInputError, SpecMismatchError
-from guardrl.guard import Decision, Guardrail, Tier
+from guardrl.runtime.bundle import FeatureSpec
+from guardrl.runtime.guard import Guardrail
+from guardrl.runtime.records import Decision, Tier
 
 if TYPE_CHECKING:
     from guardrl.tasks.base import Geometry, Task
@@ -46,7 +48,7 @@ def _value(x: float) -> float | None:
 
 
 class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.RecordConstructorArgs):
-    """An env whose actions pass through a :class:`~guardrl.guard.Guardrail` first.
+    """An env whose actions pass through a :class:`~guardrl.runtime.guard.Guardrail` first.
 
     ``env`` is the env to guard, built by ``task.make_env()`` or one with the same
     structure (the task adapter computes the geometry from it); ``guard`` a guard or the
@@ -56,11 +58,12 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
     The constructor checks the spaces: the env's action space must be a
     :class:`gymnasium.spaces.Box` of the guard's action size with the guard's action box,
     and the task must compute the features the guard was trained on (the bundle's
-    :class:`~guardrl.bundle.FeatureSpec`, or at least their number for a guard built in
+    :class:`~guardrl.runtime.bundle.FeatureSpec`, or at least their number for a guard built in
     memory); otherwise it raises :class:`~guardrl.errors.SpecMismatchError`.
 
     Each :meth:`step` reports its decision in ``info["guardrail"]``: ``tier`` (label) and
-    ``tier_code`` (:class:`~guardrl.guard.Tier`), ``hard_risk_before`` / ``soft_cost_before``
+    ``tier_code`` (:class:`~guardrl.runtime.records.Tier`),
+    ``hard_risk_before`` / ``soft_cost_before``
     (Q̂_H, Q̂_S at a_nom, Eqs. 4.6-4.7), ``hard_risk_after`` / ``soft_cost_after``, the twin
     ``disagreement``, ``triggers`` (C1-C3), ``accepted``, ``lock_steps``, the ``clearance``
     and ``approach_speed`` it decided on, ``nominal_action``, ``executed_action``,
@@ -87,9 +90,9 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
     Example:
         >>> import numpy as np
         >>> import guardrl
-        >>> from guardrl.bundle import DEMO_BUNDLE
+        >>> from guardrl.runtime.bundle import DEMO_BUNDLE
         >>> from guardrl.tasks import make_task
-        >>> from guardrl.wrappers import GuardedEnv
+        >>> from guardrl.runtime.wrappers import GuardedEnv
         >>> task = make_task("pointmaze-medium")
         >>> env = GuardedEnv(task.make_env(), guardrl.load(DEMO_BUNDLE), task)
         >>> obs, info = env.reset(seed=4)
@@ -123,7 +126,7 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
                                                  record_latency=record_latency)
         gym.ActionWrapper.__init__(self, env)
         if isinstance(guard, str | os.PathLike):
-            from guardrl.bundle import load
+            from guardrl.runtime.bundle import load
 
             guard = load(guard)
         if not isinstance(guard, Guardrail):
@@ -168,7 +171,8 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
         self._obs_error = ""
         self._started = False
         self.last_decision: Decision | None = None
-        """The :class:`~guardrl.guard.Decision` of the last step (None before the first)."""
+        """The :class:`~guardrl.runtime.records.Decision` of the last step (None before the
+        first)."""
 
     # -- gymnasium API -----------------------------------------------------------------
     def reset(

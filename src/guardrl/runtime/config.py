@@ -1,0 +1,198 @@
+"""Thresholds and search settings of the guard cascade (Table B.3): :class:`GuardConfig`."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from guardrl.errors import ConfigError
+
+if TYPE_CHECKING:  # torch is imported only to read weights from modules (cold-start cost)
+    pass
+
+
+BOX_TOLERANCE = 1e-6
+"""How far (per coordinate) a nominal action may lie outside the action box."""
+
+
+@dataclass(frozen=True)
+class GuardConfig:
+    """Thresholds and search settings of the guard cascade (Table B.3, PointMaze defaults).
+
+    The three thesis variants are switches of one guard: Full (``soft_correction`` and
+    ``recovery``), Soft-only (``recovery=False``) and Recovery-only
+    (``soft_correction=False``); see :meth:`variant`.
+    """
+
+    approach_threshold: float = 0.01
+    """Directional gate v_thre (Eq. 4.12): ``v_app <= v_thre`` skips the critic."""
+    hard_high: float = 0.40
+    """θ_H^high of trigger C1 (Eq. 4.14): ``Q̂_H >= θ_H^high``; in [0, 1]."""
+    hard_low: float = 0.30
+    """θ_H^low of trigger C2 (Eq. 4.15): ``Q̂_H >= θ_H^low`` and ``Q̂_S >= θ_S``; <= hard_high."""
+    soft_threshold: float = 7.0
+    """θ_S of trigger C2 (Eq. 4.15), on the discounted soft cost Q̂_S; >= 0."""
+    uncertainty_threshold: float = 0.30
+    """θ_u of trigger C3 (Eq. 4.16): twin disagreement ``û_H >= θ_u``; in [0, 1]."""
+    recovery_threshold: float = 0.50
+    """θ_rec of the emergency test (Eq. 4.13) on the reference critic's Q̂_H; in [0, 1]."""
+    recovery_enter: float = 0.25
+    """δ_enter (Eq. 4.13): emergency Recovery needs clearance ``d_obs < δ_enter``."""
+    recovery_exit: float = 0.35
+    """Clearance at which a Recovery lock is released; >= recovery_enter (hysteresis)."""
+    recovery_max_lock: int = 20
+    """Longest a Recovery lock lasts, in steps (the triggering step counts as the first)."""
+    candidates: int = 64
+    """Number K of random candidates drawn in the trust region (Eq. 4.18); >= 1."""
+    refine: int = 4
+    """Number n_refine of best candidates refined by projection (Eq. 4.19); 1..K."""
+    projection_steps: int = 8
+    """Projected gradient steps T_proj per refined candidate (Eq. 4.19); >= 0."""
+    trust_radius: float = 0.50
+    """Trust-region radius δ: every correction satisfies ``||a - a_nom|| <= δ``; > 0."""
+    step_size: float = 0.08
+    """Step η of the normalised gradient step ``a <- Π[a - η ∇L/||∇L||]`` (Eq. 4.19); > 0."""
+    hinge_ratio: float = 0.9
+    """κ of the hard hinge in Eq. 4.20; the PointMaze table omits it, 0.9 is the arm value."""
+    hard_loss_weight: float = 12.0
+    """λ_H of the hinge term ``max(0, Q̂_H(a) - κ Q̂_H(a_nom))²`` in Eq. 4.20; >= 0."""
+    soft_loss_weight: float = 0.10
+    """λ_S of the soft term ``Q̂_S(a)`` in Eq. 4.20; >= 0."""
+    action_weight: float = 1.0
+    """λ_a of the proximity term ``||a - a_nom||²`` in Eq. 4.20; >= 0."""
+    score_soft_weight: float = 0.1
+    """w_S of the soft cost in the candidate score (Eq. 4.18); >= 0."""
+    score_distance_weight: float = 4.0
+    """w_d of the squared distance to a_nom in the candidate score (Eq. 4.18); >= 0."""
+    feasibility_margin: float = 0.0005
+    """ε_F (Eq. 4.21): a correction needs ``Q̂_H(a_nom) - Q̂_H(a_soft) >= ε_F``; >= 0."""
+    merit_threshold: float = 0.002
+    """ε_M: hard improvements below it also need a non-negative merit change Δ_M; >= 0."""
+    merit_penalty: float = 0.1
+    """β_M: weight of ``||a_soft - a_nom||²`` in the merit change Δ_M; >= 0."""
+    soft_correction: bool = True
+    """Run the soft correction on a trigger (False: the Recovery-only variant)."""
+    recovery: bool = True
+    """Allow emergency Recovery (False: the Soft-only variant)."""
+    seed: int = 0
+    """Seed of the guard's own candidate generator; >= 0."""
+    warm_start: bool = False
+    """Warm start (Sec. 6.3): when the previous step of the same env executed an accepted
+    soft correction ``Δ = a_soft - a_nom``, the last of this step's K candidates is replaced
+    by ``clip(a_nom + Δ)`` (still in the trust region). The K candidates are drawn as
+    without it, so the generator stays in step. Needs a per-env state: :meth:`Guardrail.decide`
+    or :meth:`Guardrail.decide_batch` with a :class:`RecoveryLock`."""
+    on_invalid: str = "raise"
+    """What :meth:`Guardrail.decide` does with invalid input: NaN/inf or wrong-shaped
+    features/clearance/approach, or a nominal action that is NaN or outside the action box
+    beyond :data:`BOX_TOLERANCE`. ``"raise"`` (default): :class:`InvalidInputError` saying
+    what was expected and what came. ``"stop"``: execute the zero-effort action, the
+    action-box midpoint clipped into the box. ``"recovery"``: execute the Recovery Actor's
+    action on a sanitised input (non-finite features set to 0, an invalid nominal replaced by
+    the box midpoint); ``"stop"`` when there is no actor or the features cannot be
+    sanitised (wrong shape). Both fail-safes record tier ``invalid`` and the message in
+    :attr:`Decision.invalid_reason`. :meth:`Guardrail.decide_batch` always raises."""
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise :class:`ConfigError` naming the first field that is out of range."""
+        _cfg_float("approach_threshold", self.approach_threshold)
+        for name in ("hard_high", "hard_low", "uncertainty_threshold", "recovery_threshold"):
+            _cfg_float(name, getattr(self, name), low=0.0, high=1.0)
+        if self.hard_low > self.hard_high:
+            raise ConfigError(
+                f"GuardConfig.hard_low must be <= hard_high ({self.hard_high}), "
+                f"got {self.hard_low}"
+            )
+        _cfg_float("soft_threshold", self.soft_threshold, low=0.0)
+        _cfg_float("recovery_enter", self.recovery_enter)
+        _cfg_float("recovery_exit", self.recovery_exit)
+        if self.recovery_exit < self.recovery_enter:
+            raise ConfigError(
+                f"GuardConfig.recovery_exit must be >= recovery_enter ({self.recovery_enter}), "
+                f"got {self.recovery_exit}"
+            )
+        _cfg_int("recovery_max_lock", self.recovery_max_lock, minimum=1)
+        _cfg_int("candidates", self.candidates, minimum=1)
+        _cfg_int("refine", self.refine, minimum=1)
+        if self.refine > self.candidates:
+            raise ConfigError(
+                f"GuardConfig.refine must be <= candidates ({self.candidates}), "
+                f"got {self.refine}"
+            )
+        _cfg_int("projection_steps", self.projection_steps, minimum=0)
+        _cfg_float("trust_radius", self.trust_radius, low=0.0, low_open=True)
+        _cfg_float("step_size", self.step_size, low=0.0, low_open=True)
+        _cfg_float("hinge_ratio", self.hinge_ratio, low=0.0, high=1.0)
+        for name in (
+            "hard_loss_weight",
+            "soft_loss_weight",
+            "action_weight",
+            "score_soft_weight",
+            "score_distance_weight",
+            "feasibility_margin",
+            "merit_threshold",
+            "merit_penalty",
+        ):
+            _cfg_float(name, getattr(self, name), low=0.0)
+        for name in ("soft_correction", "recovery", "warm_start"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"GuardConfig.{name} must be a bool, got {getattr(self, name)!r}")
+        _cfg_int("seed", self.seed, minimum=0)
+        if not isinstance(self.on_invalid, str) or self.on_invalid not in _ON_INVALID:
+            raise ConfigError(
+                f"GuardConfig.on_invalid must be one of {', '.join(map(repr, _ON_INVALID))}, "
+                f"got {self.on_invalid!r}"
+            )
+
+    def variant(self, name: str) -> GuardConfig:
+        """Copy switched to a thesis variant: ``full``, ``soft-only`` or ``recovery-only``."""
+        switches = {
+            "full": (True, True),
+            "soft-only": (True, False),
+            "recovery-only": (False, True),
+        }
+        key = name.strip().lower().replace("_", "-")
+        if key not in switches:
+            raise ConfigError(
+                f"GuardConfig.variant: expected one of {', '.join(switches)}, got {name!r}"
+            )
+        soft, rec = switches[key]
+        return dataclasses.replace(self, soft_correction=soft, recovery=rec)
+
+
+_ON_INVALID = ("raise", "stop", "recovery")
+"""Allowed values of :attr:`GuardConfig.on_invalid`."""
+
+
+def _cfg_int(name: str, value: object, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise ConfigError(f"GuardConfig.{name} must be an integer, got {value!r}")
+    if value < minimum:
+        raise ConfigError(f"GuardConfig.{name} must be >= {minimum}, got {value}")
+
+
+def _cfg_float(
+    name: str,
+    value: object,
+    low: float = -math.inf,
+    high: float = math.inf,
+    low_open: bool = False,
+) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ConfigError(f"GuardConfig.{name} must be a number, got {value!r}")
+    v = float(value)
+    too_low = v <= low if low_open else v < low
+    if not math.isfinite(v) or too_low or v > high:
+        left = "(" if low_open else "["
+        right = ")" if math.isinf(high) else "]"
+        raise ConfigError(
+            f"GuardConfig.{name} must be finite and in {left}{low:g}, {high:g}{right}, got {v}"
+        )
+
