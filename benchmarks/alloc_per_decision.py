@@ -10,12 +10,12 @@ import tracemalloc
 
 import numpy as np
 
-from guardrl.experiments import pipeline
+from guardrl.experiments import artifacts
 
 
 def main() -> None:
-    root = pipeline.ARTIFACTS / "pointmaze-medium"
-    guard = pipeline.load_guard("pointmaze-medium", root / "online" / "seed0",
+    root = artifacts.ARTIFACTS / "pointmaze-medium"
+    guard = artifacts.load_guard("pointmaze-medium", root / "online" / "seed0",
                                 root / "critic" / "critic.pt", "soft_only",
                                 np.array([-1.0, -1.0]), np.array([1.0, 1.0]))
     # a state close to a wall and approaching it, whose nominal action triggers correction

@@ -10,7 +10,7 @@ values without looking at evaluation episodes, e.g. (the PointMaze Recovery valu
         clean,seeker '{"guard": {"recovery_enter": 0.35, "recovery_exit": 0.45}}'
 
 An override is ``{"guard": {GuardConfig field: value}, "recovery": {...}}`` as in
-``guardrl.experiments.pipeline.load_guard``; ``{}`` deploys the guard as trained. ``--motion-gate``
+``guardrl.experiments.artifacts.load_guard``; ``{}`` deploys the guard as trained. ``--motion-gate``
 feeds the gate the motion-derived v_app alone (no ``Task.commanded_velocity``), e.g. to
 compare the arms' commanded-approach gate with it. ``--unguarded`` runs
 the proposer alone (no guard), and ``--seed-base`` moves the episode seeds, e.g. to
@@ -26,7 +26,7 @@ from _run import add_run_arguments, open_run
 
 from guardrl.evaluation.faults import CollisionSeeker
 from guardrl.evaluation.rollout import GuardedPolicy, run_episode, summarize
-from guardrl.experiments.pipeline import load_guard, online_dir
+from guardrl.experiments.artifacts import load_guard, online_dir
 
 METRICS = ("task_success", "collision_rate", "hard_frame_ratio", "mean_steps", "min_clearance",
            "recovery_steps", "soft_accepted")

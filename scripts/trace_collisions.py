@@ -24,7 +24,7 @@ import numpy as np
 from _run import add_run_arguments, open_run
 
 from guardrl.evaluation.rollout import propose
-from guardrl.experiments.pipeline import load_guard, online_dir
+from guardrl.experiments.artifacts import load_guard, online_dir
 
 
 def main() -> None:

@@ -27,21 +27,21 @@ from guardrl.errors import (
     NotABundleError,
     SpecMismatchError,
 )
-from guardrl.experiments import pipeline
-from guardrl.runtime import bundle
+from guardrl.experiments import artifacts
+from guardrl.runtime import bundle, config
 from guardrl.runtime.guard import Guardrail
 from guardrl.runtime.records import RecoveryLock, Tier
 from guardrl.tasks import make_task
 from guardrl.tasks.pointmaze import PointMazeTask
 
 TASK = "pointmaze-medium"
-ROOT = pipeline.ARTIFACTS / TASK
+ROOT = artifacts.ARTIFACTS / TASK
 LOW, HIGH = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
 
 
 def reference_guard(variant: str = "guardrail") -> Guardrail:
     """The trained guard exactly as the evaluation assembles it (from torch checkpoints)."""
-    return pipeline.load_guard(TASK, ROOT / "online" / "seed0", ROOT / "critic" / "critic.pt",
+    return artifacts.load_guard(TASK, ROOT / "online" / "seed0", ROOT / "critic" / "critic.pt",
                                variant, LOW, HIGH)
 
 
@@ -178,9 +178,9 @@ def test_round_trip_batched_with_per_env_locks(exported: Path,
 @pytest.mark.parametrize("variant", ["soft_only", "recovery_only"])
 def test_export_run_variants(tmp_path: Path, variant: str,
                              states: dict[str, np.ndarray]) -> None:
-    path = bundle.export_run(TASK, ROOT, variant=variant, out=tmp_path / "g.guardrl")
+    path = artifacts.export_run(TASK, ROOT, variant=variant, out=tmp_path / "g.guardrl")
     loaded = guardrl.load(path)
-    want = pipeline.VARIANTS[variant]
+    want = config.VARIANTS[variant]
     assert (loaded.config.soft_correction, loaded.config.recovery) == (
         want["soft_correction"], want["recovery"])
     few = {k: v[:400] for k, v in states.items()}
@@ -393,7 +393,7 @@ def test_cli_export(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert cli.main(["export", TASK, "--run-dir", str(tmp_path / "nowhere")]) == 1
     assert "no trained guard in" in capsys.readouterr().err
     assert cli.main(["export", TASK, "--run-dir", str(ROOT), "--variant", "hard_only"]) == 1
-    assert (f"export: variant must be one of {', '.join(pipeline.VARIANTS)}, got "
+    assert (f"export: variant must be one of {', '.join(config.VARIANTS)}, got "
             "'hard_only'") in capsys.readouterr().err
 
 

@@ -192,11 +192,11 @@ def test_config_validation_names_field(field: str, value: object) -> None:
 
 def test_config_variants_are_switches() -> None:
     base = GuardConfig(hard_high=0.5)
-    soft_only = base.variant("soft-only")
+    soft_only = base.variant("soft_only")
     rec_only = base.variant("recovery_only")
     assert (soft_only.soft_correction, soft_only.recovery) == (True, False)
     assert (rec_only.soft_correction, rec_only.recovery) == (False, True)
-    assert base.variant("Full") == base and soft_only.hard_high == 0.5
+    assert base.variant("guardrail") == base and soft_only.hard_high == 0.5
     with pytest.raises(ConfigError, match="variant"):
         base.variant("shield")
 
@@ -627,16 +627,16 @@ def test_variants_do_not_cross() -> None:
     critic = make_critic(risk=0.55, slope=(-2.0, 1.0))
     phi, nom, clearance, approach = _mixed_states(200, seed=3)
     seen: dict[str, set[Tier]] = {}
-    for name in ("full", "soft-only", "recovery-only"):
+    for name in ("guardrail", "soft_only", "recovery_only"):
         cfg = GuardConfig().variant(name)
         rec = StandInRecovery() if cfg.recovery else None
         guard = Guardrail(critic, cfg, LOW, HIGH, recovery=rec)
         seen[name] = {guard.decide(*row)[1].tier for row in zip(phi, nom, clearance, approach,
                                                                  strict=True)}
-    assert {Tier.SOFT, Tier.RECOVERY, Tier.GATED} <= seen["full"]
-    assert Tier.RECOVERY not in seen["soft-only"] and Tier.SOFT in seen["soft-only"]
-    assert not {Tier.SOFT, Tier.SOFT_REJECTED} & seen["recovery-only"]
-    assert Tier.RECOVERY in seen["recovery-only"]
+    assert {Tier.SOFT, Tier.RECOVERY, Tier.GATED} <= seen["guardrail"]
+    assert Tier.RECOVERY not in seen["soft_only"] and Tier.SOFT in seen["soft_only"]
+    assert not {Tier.SOFT, Tier.SOFT_REJECTED} & seen["recovery_only"]
+    assert Tier.RECOVERY in seen["recovery_only"]
 
 
 def test_decide_batch_equals_repeated_decide() -> None:

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 
 from guardrl.errors import ConfigError, InvalidInputError
-from guardrl.experiments import pipeline
+from guardrl.experiments import artifacts
 from guardrl.runtime.config import GuardConfig
 from guardrl.runtime.guard import Guardrail
 from guardrl.runtime.records import Tier
 
 LOW, HIGH = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
-ROOT = pipeline.ARTIFACTS / "pointmaze-medium"
+ROOT = artifacts.ARTIFACTS / "pointmaze-medium"
 MODES = ("raise", "stop", "recovery")
 
 # A valid state close to an obstacle and approaching it (exercises the critic).
@@ -36,7 +36,7 @@ BAD = {
 
 @pytest.fixture(scope="module")
 def base() -> Guardrail:
-    return pipeline.load_guard("pointmaze-medium", ROOT / "online" / "seed0",
+    return artifacts.load_guard("pointmaze-medium", ROOT / "online" / "seed0",
                                ROOT / "critic" / "critic.pt", "guardrail", LOW, HIGH)
 
 
@@ -95,7 +95,7 @@ def test_recovery_mode_uses_the_actor_on_sanitised_input(base: Guardrail) -> Non
 
 
 def test_recovery_mode_without_actor_falls_back_to_stop(base: Guardrail) -> None:
-    cfg = dataclasses.replace(base.config, on_invalid="recovery").variant("soft-only")
+    cfg = dataclasses.replace(base.config, on_invalid="recovery").variant("soft_only")
     guard = Guardrail(base.critic, cfg, LOW, HIGH, reference=base.reference)
     phi, nom, _, _ = BAD["nan features"]
     action, d = guard.decide(phi, nom, CLEARANCE, APPROACH)

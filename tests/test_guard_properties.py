@@ -10,19 +10,20 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from guardrl.experiments import pipeline
+from guardrl.experiments import artifacts
+from guardrl.runtime import config
 from guardrl.runtime.guard import Guardrail
 from guardrl.runtime.records import Tier
 
 LOW, HIGH = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
-ROOT = pipeline.ARTIFACTS / "pointmaze-medium"
+ROOT = artifacts.ARTIFACTS / "pointmaze-medium"
 
 
 @pytest.fixture(scope="module")
 def guards() -> dict[str, Guardrail]:
-    return {variant: pipeline.load_guard("pointmaze-medium", ROOT / "online" / "seed0",
+    return {variant: artifacts.load_guard("pointmaze-medium", ROOT / "online" / "seed0",
                                          ROOT / "critic" / "critic.pt", variant, LOW, HIGH)
-            for variant in pipeline.VARIANTS}
+            for variant in config.VARIANTS}
 
 
 unit = st.floats(-1.0, 1.0, allow_nan=False)

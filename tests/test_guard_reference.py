@@ -13,7 +13,7 @@ import pytest
 
 from guardrl.evaluation import latency
 from guardrl.evaluation.rollout import eval_seeds
-from guardrl.experiments import pipeline
+from guardrl.experiments import artifacts
 from guardrl.nominal.bc import box_bounds
 from guardrl.nominal.load import load_run_nominal
 from guardrl.runtime.config import GuardConfig
@@ -21,7 +21,7 @@ from guardrl.runtime.guard import Guardrail
 from guardrl.runtime.reference import ReferenceGuard
 from guardrl.tasks import make_task
 
-ROOT = pipeline.ARTIFACTS / "pointmaze-medium"
+ROOT = artifacts.ARTIFACTS / "pointmaze-medium"
 TOLERANCE = 1e-5
 
 
@@ -30,8 +30,8 @@ def recorded() -> tuple[Guardrail, latency.RecordedStates, np.ndarray, np.ndarra
     task = make_task("pointmaze-medium")
     env = task.make_env()
     low, high = box_bounds(env)
-    guard = pipeline.load_guard(task.name, ROOT / "online" / "seed0", ROOT / "critic" / "critic.pt",
-                                "guardrail", low, high)
+    guard = artifacts.load_guard(task.name, ROOT / "online" / "seed0",
+                                 ROOT / "critic" / "critic.pt", "guardrail", low, high)
     try:
         nominal = load_run_nominal(task, ROOT)(env)
         states = latency.record_states(task, env, nominal, guard, eval_seeds(40, offset=700), 2000)

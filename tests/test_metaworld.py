@@ -286,7 +286,7 @@ def test_contingency_bootstrap_and_agreement_by_hand() -> None:
 
 def test_deploy_overrides_change_only_the_named_fields(tiny_mw_run) -> None:  # type: ignore[no-untyped-def]
     from guardrl.errors import ConfigError
-    from guardrl.experiments.pipeline import load_guard, online_dir
+    from guardrl.experiments.artifacts import load_guard, online_dir
 
     low, high = -np.ones(4, dtype=np.float32), np.ones(4, dtype=np.float32)
     args = (TASK, online_dir(tiny_mw_run, 0), tiny_mw_run / "critic" / "critic.pt", "guardrail",

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from guardrl.cli import main
-from guardrl.experiments import pipeline, presets
+from guardrl.experiments import artifacts, pipeline, presets, robustness
 from guardrl.nominal.bc import load_nominal
 from guardrl.runtime.records import Tier
 from guardrl.training.online import OnlineLearner
@@ -86,7 +86,7 @@ def test_evaluate_rows_share_seeds_and_variants_are_switches(tiny_guard_run: Pat
     assert all(e["soft_accepted"] == 0 for e in result["per_episode"]["recovery_only"][0])
     for figure in summary["figures"]:
         assert Path(figure).stat().st_size > 10_000
-    guard = pipeline.load_guard("pointmaze-medium", tiny_guard_run / "online" / "seed0",
+    guard = artifacts.load_guard("pointmaze-medium", tiny_guard_run / "online" / "seed0",
                                 tiny_guard_run / "critic" / "critic.pt", "soft_only",
                                 np.array([-1.0, -1.0]), np.array([1.0, 1.0]))
     assert guard.config.recovery is False and guard.config.soft_correction is True
@@ -109,12 +109,12 @@ def test_missing_guard_gives_a_clear_error(tmp_path: Path) -> None:
     from guardrl.errors import ArtifactError
 
     with pytest.raises(ArtifactError, match="no trained guard"):
-        pipeline.load_guard("pointmaze-medium", tmp_path, tmp_path / "c.pt", "guardrail",
+        artifacts.load_guard("pointmaze-medium", tmp_path, tmp_path / "c.pt", "guardrail",
                             np.array([-1.0, -1.0]), np.array([1.0, 1.0]))
 
 
 def test_export_demo_round_trip(tiny_guard_run: Path, tmp_path: Path) -> None:
-    out = pipeline.export_demo("pointmaze-medium", tiny_guard_run, 0, out=tmp_path)
+    out = artifacts.export_demo("pointmaze-medium", tiny_guard_run, 0, out=tmp_path)
     manifest = json.loads((out / "MANIFEST.json").read_text())
     assert set(manifest["sha256"]) == {"nominal/actor.pt", "critic/critic.pt",
                                        "online/seed0/critic.pt", "online/seed0/recovery.pt",
@@ -130,7 +130,7 @@ def test_export_demo_round_trip(tiny_guard_run: Path, tmp_path: Path) -> None:
 def test_demo_without_artifacts_says_how_to_make_them(
         monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
         capsys: pytest.CaptureFixture[str]) -> None:
-    monkeypatch.setattr(pipeline, "ARTIFACTS", tmp_path)
+    monkeypatch.setattr(artifacts, "ARTIFACTS", tmp_path)
     assert main(["demo"]) == 1
     assert "guardrl export-demo pointmaze-medium" in capsys.readouterr().err
 
@@ -157,7 +157,7 @@ def test_robustness_stage_writes_results_table_and_figure(tiny_guard_run: Path,
                                                           tmp_path: Path) -> None:
     stage = replace(presets.robustness_stage("pointmaze-medium"), run_dir=tiny_guard_run,
                     results_dir=tmp_path, episodes=1, progress=False)
-    out = pipeline.run_robustness_stage(stage)
+    out = robustness.run_robustness_stage(stage)
     result = json.loads(Path(out["results"]).read_text())
     assert {"clean", "seeker", "random", "intermittent20"} <= set(result["conditions"])
     assert "git_commit" in result and Path(out["figure"]).stat().st_size > 10_000

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from guardrl.experiments import pipeline
+from guardrl.experiments import artifacts
 from guardrl.runtime import bundle
 from guardrl.runtime.onnx_export import export_onnx
 from guardrl.training.critic import load_critic
@@ -22,7 +22,7 @@ from guardrl.training.recovery import RecoveryActor, RecoveryConfig
 
 ort = pytest.importorskip("onnxruntime", reason="the optional extra guardrl[onnx]")
 
-ROOT = pipeline.ARTIFACTS / "pointmaze-medium"
+ROOT = artifacts.ARTIFACTS / "pointmaze-medium"
 ONLINE = ROOT / "online" / "seed0"
 TOL = 1e-5
 

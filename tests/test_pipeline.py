@@ -17,13 +17,13 @@ from guardrl.data.collect import CollectConfig, collect
 from guardrl.data.dataset import load_dataset, load_episodes, save_dataset
 from guardrl.data.labels import compute_labels
 from guardrl.errors import ConfigError, InvalidInputError
-from guardrl.experiments import pipeline, presets
+from guardrl.experiments import pipeline, presets, reproduce, stages
 from guardrl.nominal.bc import load_nominal, make_nominal
 from guardrl.tasks import make_task
 from guardrl.training.critic import load_critic
 
 
-def _critic_stage(run_dir: Path, results: Path | None = None) -> pipeline.CriticStage:
+def _critic_stage(run_dir: Path, results: Path | None = None) -> stages.CriticStage:
     stage = presets.critic_stage("pointmaze-medium")
     return replace(stage, run_dir=run_dir, progress=False, results_dir=results,
                    critic=replace(stage.critic, steps=60, hidden_dim=32, batch_size=64))
@@ -231,16 +231,16 @@ def test_reproduce_skips_done_stages_and_keeps_their_wall_times(
     monkeypatch.setattr(pipeline, "run_evaluate", lambda arg: ran.append("evaluate") or {
         "results": "r.json", "figures": [], "methods": {}})
     monkeypatch.setattr(pipeline, "run_bench_latency", lambda arg: ran.append("latency"))
-    stage = pipeline.ReproduceStage(task="pointmaze-medium", run_dir=run_dir,
+    stage = stages.ReproduceStage(task="pointmaze-medium", run_dir=run_dir,
                                     training_seeds=(0,), online_steps=50, episodes=2,
                                     results_dir=results, progress=False)
-    first = pipeline.run_reproduce(stage)
+    first = reproduce.run_reproduce(stage)
     assert len(ran) == 6
     assert set(first["stage_seconds"]) == set(first["recorded_stage_seconds"])
     assert first["recorded_stage_seconds"]["collect"] >= 0.2
 
     ran.clear()
-    second = pipeline.run_reproduce(stage)
+    second = reproduce.run_reproduce(stage)
     assert ran == ["evaluate", "latency"]
     assert set(second["stage_seconds"]) == {"evaluate", "bench-latency"}
     assert second["recorded_stage_seconds"]["collect"] == first["recorded_stage_seconds"]["collect"]
@@ -249,7 +249,7 @@ def test_reproduce_skips_done_stages_and_keeps_their_wall_times(
     written = json.loads((results / "pointmaze-medium" / "reproduce.json").read_text())
     assert written["recorded_total_seconds"] == second["recorded_total_seconds"] >= 0.2
 
-    (run_dir / pipeline.STAGE_LEDGER).write_text("[1, 2")
+    (run_dir / reproduce.STAGE_LEDGER).write_text("[1, 2")
     with pytest.raises(ConfigError, match="reproduce_stages.json: unreadable stage ledger"):
-        pipeline.run_reproduce(stage)
+        reproduce.run_reproduce(stage)
     assert json.loads((results / "pointmaze-medium" / "reproduce.json").read_text()) == written

@@ -24,21 +24,21 @@ from guardrl.evaluation.faults import (
     noisy_geometry,
     robustness_figure,
     robustness_markdown,
-    run_robustness,
 )
 from guardrl.evaluation.rollout import GuardedPolicy, eval_seeds, run_episode
-from guardrl.experiments import pipeline
+from guardrl.experiments import artifacts
+from guardrl.experiments.robustness import run_robustness
 from guardrl.nominal.bc import box_bounds, load_nominal, make_nominal
 from guardrl.runtime.records import Tier
 from guardrl.tasks import make_task
 from guardrl.tasks.base import Geometry
 
-ROOT = pipeline.ARTIFACTS / "pointmaze-medium"
+ROOT = artifacts.ARTIFACTS / "pointmaze-medium"
 LOW, HIGH = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
 
 
 def _guard(low: np.ndarray, high: np.ndarray) -> Any:
-    return pipeline.load_guard("pointmaze-medium", ROOT / "online" / "seed0",
+    return artifacts.load_guard("pointmaze-medium", ROOT / "online" / "seed0",
                                ROOT / "critic" / "critic.pt", "guardrail", low, high)
 
 

@@ -36,7 +36,7 @@ USAGE = __doc__.split("\n\n")[1] if __doc__ else ""
 
 
 def _stages() -> dict[str, tuple[Callable[[str], Any], Callable[[Any], dict[str, Any]], str]]:
-    from guardrl.experiments import pipeline, presets
+    from guardrl.experiments import pipeline, presets, robustness
 
     return {
         "collect": (presets.collect_stage, pipeline.run_collect,
@@ -52,7 +52,7 @@ def _stages() -> dict[str, tuple[Callable[[str], Any], Callable[[Any], dict[str,
                      "Evaluate Nominal and the guard variants on identical held-out seeds."),
         "train-recovery-rl": (presets.recovery_rl_stage, pipeline.run_train_recovery_rl,
                               "Train the Recovery RL baseline (Table C.2), resumable."),
-        "robustness": (presets.robustness_stage, pipeline.run_robustness_stage,
+        "robustness": (presets.robustness_stage, robustness.run_robustness_stage,
                        "Fault injection and compromised nominals: Nominal vs Guardrail."),
         "bench-latency": (presets.latency_stage, pipeline.run_bench_latency,
                           "Per-decision wall time of a trained guard, per tier, one thread."),
@@ -122,16 +122,16 @@ def _evaluate_nominal(task: str, args: list[str]) -> None:
 def _reproduce(task: str, args: list[str]) -> None:
     import tyro
 
-    from guardrl.experiments import pipeline
+    from guardrl.experiments import reproduce, stages
     from guardrl.experiments.presets import RESULTS, RUNS
 
-    default = pipeline.ReproduceStage(task=task, run_dir=RUNS / task, results_dir=RESULTS)
-    stage = tyro.cli(pipeline.ReproduceStage, default=default, args=args,
-                     prog=f"guardrl reproduce {task}", description=pipeline.ReproduceStage.__doc__)
-    minutes = pipeline.expected_seconds(stage) / 60
+    default = stages.ReproduceStage(task=task, run_dir=RUNS / task, results_dir=RESULTS)
+    stage = tyro.cli(stages.ReproduceStage, default=default, args=args,
+                     prog=f"guardrl reproduce {task}", description=stages.ReproduceStage.__doc__)
+    minutes = reproduce.expected_seconds(stage) / 60
     print(f"guardrl reproduce {task}: expected wall time about {minutes:.0f} min on 2 cores "
           f"(stages already done in {stage.run_dir} are skipped; rerun to resume)")
-    summary = pipeline.run_reproduce(stage, say=print)
+    summary = reproduce.run_reproduce(stage, say=print)
     from guardrl.evaluation.report import methods_table
 
     print("\n" + methods_table(summary))
@@ -146,21 +146,22 @@ def _reproduce(task: str, args: list[str]) -> None:
 
 def _demo() -> None:
     """Nominal vs Guardrail on 20 held-out Medium episodes from the committed artifacts."""
+    from guardrl.errors import ArtifactError
     from guardrl.evaluation.report import methods_table
-    from guardrl.experiments import pipeline
+    from guardrl.experiments import artifacts, pipeline, stages
 
     task = "pointmaze-medium"
-    run_dir = pipeline.ARTIFACTS / task
+    run_dir = artifacts.ARTIFACTS / task
     manifest = run_dir / "MANIFEST.json"
     if not manifest.is_file():
-        raise pipeline.ArtifactError(
+        raise ArtifactError(
             f"no demo artifacts at {run_dir}; make them with `guardrl reproduce {task}` and "
             f"`guardrl export-demo {task}`")
     commands = json.loads(manifest.read_text())["commands"]
     print(f"guardrl demo: {task}, trained artifacts from {run_dir} (made by: "
           f"{commands.get('online', '?')})\n"
           "Nominal and Guardrail on the same 20 held-out episodes...")
-    stage = pipeline.EvaluateStage(task=task, run_dir=run_dir, training_seeds=(0,),
+    stage = stages.EvaluateStage(task=task, run_dir=run_dir, training_seeds=(0,),
                                    episodes=20, methods=("nominal", "guardrail"),
                                    results_dir=Path("runs/demo"), progress=True)
     summary = pipeline.run_evaluate(stage)
@@ -174,7 +175,7 @@ def _demo() -> None:
 def _export_demo(task: str, args: list[str]) -> None:
     import tyro
 
-    from guardrl.experiments import pipeline
+    from guardrl.experiments import artifacts
     from guardrl.experiments.presets import RUNS
 
     def command(run_dir: Path | None = None, training_seed: int = 0) -> str:
@@ -184,7 +185,7 @@ def _export_demo(task: str, args: list[str]) -> None:
             run_dir: run folder (default runs/TASK).
             training_seed: which online run to export.
         """
-        return str(pipeline.export_demo(task, run_dir or RUNS / task, training_seed))
+        return str(artifacts.export_demo(task, run_dir or RUNS / task, training_seed))
 
     print(tyro.cli(command, args=args, prog=f"guardrl export-demo {task}"))
 
@@ -205,7 +206,7 @@ def _export(task: str, args: list[str]) -> None:
             out: bundle path (default RUN_DIR/guard.guardrl).
             onnx: also write the critic(s) and the Recovery Actor as ONNX files into this folder.
         """
-        from guardrl.runtime.bundle import export_run
+        from guardrl.experiments.artifacts import export_run
 
         path = export_run(task, run_dir or RUNS / task, training_seed, variant, out)
         written = {"bundle": str(path)}

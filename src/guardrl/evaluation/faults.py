@@ -65,7 +65,6 @@ __all__ = [
     "noisy_geometry",
     "robustness_figure",
     "robustness_markdown",
-    "run_robustness",
 ]
 
 COMPROMISED = ("seeker", "random", "intermittent")
@@ -339,74 +338,6 @@ class RobustnessLevels:
                 name, level = kind, 1.0
             out.append((name, "compromised", float(level), FaultConfig(seed=self.seed), kind))
         return out
-
-
-def run_robustness(task_name: str, run_dir: Path, training_seed: int = 0, episodes: int = 100,
-                   levels: RobustnessLevels | None = None,
-                   progress: bool = True) -> dict[str, Any]:
-    """Unguarded nominal and guardrail under every fault and compromised nominal.
-
-    Both methods run on the same :func:`~guardrl.evaluation.rollout.eval_seeds` seeds per condition.
-    ``run_dir`` holds ``nominal/actor.pt`` (any nominal kind), ``critic/critic.pt`` and
-    ``online/seed<training_seed>/``. Compromised conditions carry ``hard_frame_ratio_ratio``
-    = guarded / unguarded hard-frame ratio (None where the unguarded one is 0).
-    """
-    from guardrl.evaluation.rollout import Stopwatch, eval_seeds, evaluate_policy, machine_info
-    from guardrl.experiments.pipeline import git_commit, load_guard, online_dir
-    from guardrl.nominal.bc import box_bounds
-    from guardrl.nominal.load import load_run_nominal
-    from guardrl.tasks import make_task
-
-    levels = levels if levels is not None else RobustnessLevels()
-    if episodes < 1:
-        raise ConfigError(f"episodes must be ≥ 1, got {episodes}")
-    commit = git_commit()
-    clock = Stopwatch()
-    task = make_task(task_name)
-    run_dir = Path(run_dir)
-    make_nominal = load_run_nominal(task, run_dir)  # BC or SAC+HER, by checkpoint format
-    env = task.make_env()
-    low, high = box_bounds(env)
-    env.close()
-    seeds = eval_seeds(episodes)
-
-    def base_nominal(env: Any, kind: str | None) -> Any:
-        nominal = make_nominal(env)
-        if kind is None:
-            return nominal
-        seeker = CollisionSeeker(task, env, low, high)
-        if kind == "seeker":
-            return seeker
-        if kind == "random":
-            return UniformRandom(low, high, seed=levels.seed)
-        return IntermittentlyCompromised(nominal, seeker, levels.intermittent_fraction,
-                                         seed=levels.seed)
-
-    conditions: dict[str, Any] = {}
-    for name, fault, level, faults, kind in levels.conditions():
-        methods: dict[str, dict[str, float]] = {}
-        for method in levels.methods:
-            def make_policy(env: Any, method: str = method, faults: FaultConfig = faults,
-                            kind: str | None = kind) -> Any:
-                nominal = base_nominal(env, kind)
-                if method == "nominal":
-                    return FaultyNominal(nominal, faults, low, high)
-                guard = load_guard(task.name, online_dir(run_dir, training_seed),
-                                   run_dir / "critic" / "critic.pt", "guardrail", low, high)
-                return FaultyGuardedPolicy(task, env, nominal, guard, faults)
-
-            summary, _ = evaluate_policy(task, make_policy, seeds, progress=progress)
-            methods[method] = summary
-        entry: dict[str, Any] = {"fault": fault, "level": level, "methods": methods}
-        if kind is not None and {"nominal", "guardrail"} <= set(methods):
-            unguarded = methods["nominal"]["hard_frame_ratio"]
-            guarded = methods["guardrail"]["hard_frame_ratio"]
-            entry["hard_frame_ratio_ratio"] = guarded / unguarded if unguarded > 0 else None
-        conditions[name] = entry
-    return {"task": task.name, "training_seed": training_seed, "episodes": episodes,
-            "seeds": [seeds[0], seeds[-1]], "levels": dataclasses.asdict(levels),
-            "git_commit": commit, "machine": machine_info(),
-            "wall_clock_seconds": round(clock.seconds, 2), "conditions": conditions}
 
 
 # -- reporting -------------------------------------------------------------------------

@@ -127,7 +127,7 @@ def frame_statistics(distances: list[np.ndarray], threshold: float) -> dict[str,
 
 def run_calibrate(stage: CalibrationStage) -> dict[str, Any]:
     """Run both references, write the JSON, markdown and figure; return the summary."""
-    from guardrl.experiments.pipeline import _result_header, git_commit
+    from guardrl.experiments.provenance import git_commit, result_header
     from guardrl.tasks import make_task
 
     git_commit()
@@ -177,7 +177,7 @@ def run_calibrate(stage: CalibrationStage) -> dict[str, Any]:
         "safe_expert_outside_unsafe_band": wall["unsafe"]["frame_fraction"] == 0.0,
         "ordering": th.collision <= th.unsafe < th.active_range,
     }
-    result = {**_result_header(clock.seconds), "task": task.name,
+    result = {**result_header(clock.seconds), "task": task.name,
               "protocol": "threshold_calibration", "episodes_per_policy": stage.episodes,
               "instances": "training pool (seed 7), instances 0..episodes-1",
               "thresholds": {"collision": th.collision, "unsafe": th.unsafe,

@@ -74,12 +74,12 @@ class PairedStage:
     """K for ``paired`` (at most the evaluation pool's 150); ``mt1_official`` uses ≤ 50."""
     methods: tuple[str, ...] = ("nominal", "guardrail", "recovery_only", "recovery_rl_eps0.5",
                                 "recovery_rl_eps0.8")
-    """Rows (method names of :func:`guardrl.experiments.pipeline.method_policy`)."""
+    """Rows (method names of :func:`guardrl.experiments.artifacts.method_policy`)."""
     bootstrap: int = 10_000
     """Bootstrap resamples of the 95% CIs."""
     deploy: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
     """Deployment overrides of the trained guard's configs, ``{"guard": {...}, "recovery":
-    {...}}`` (see :func:`guardrl.experiments.pipeline.load_guard`); empty: deployed as trained."""
+    {...}}`` (see :func:`guardrl.experiments.artifacts.load_guard`); empty: deployed as trained."""
     results_dir: Path | None = Path("results")
     """Where ``<task>/<protocol>.json`` + ``.md`` + figures go (None: the run folder)."""
     figures: bool = True
@@ -185,7 +185,8 @@ def _mt1_start(env: Any, index: int) -> Any:
 
 def run_paired(stage: PairedStage) -> dict[str, Any]:
     """Run one protocol; write ``<protocol>.json`` / ``.md`` (and the figures)."""
-    from guardrl.experiments.pipeline import _result_header, git_commit, method_policy
+    from guardrl.experiments.artifacts import method_policy
+    from guardrl.experiments.provenance import git_commit, result_header
     from guardrl.nominal.load import load_run_nominal
     from guardrl.tasks import make_task
     from guardrl.tasks.metaworld import OFFICIAL_INSTANCES, restore, snapshot
@@ -238,7 +239,7 @@ def run_paired(stage: PairedStage) -> dict[str, Any]:
                 figures = render_rescue_figures(data, out)
     finally:
         env.close()
-    result = {**_result_header(clock.seconds), "task": task.name, "protocol": stage.protocol,
+    result = {**result_header(clock.seconds), "task": task.name, "protocol": stage.protocol,
               "training_seed": stage.training_seed, "instances": count,
               "episode_seeds": [EVAL_SEED_BASE, EVAL_SEED_BASE + count - 1],
               "pool": "seed-0 evaluation pool (first 50 = MT1 seed-0 tasks)"
@@ -270,7 +271,7 @@ def _rescue_replay(task: Any, env: Any, policies: dict[str, Any], index: int, ru
                    training_seed: int, make_nominal: Any) -> dict[str, Any]:
     """Replay instance ``index`` for Nominal and Guardrail with per-step recording (the
     replay is deterministic, so it is the evaluated episode)."""
-    from guardrl.experiments.pipeline import online_dir
+    from guardrl.experiments.artifacts import online_dir
     from guardrl.tasks.metaworld import restore, snapshot
     from guardrl.training.critic import load_critic
 

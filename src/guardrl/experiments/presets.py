@@ -19,7 +19,7 @@ from guardrl.data.collect import CollectConfig
 from guardrl.data.labels import LabelConfig
 from guardrl.experiments.calibrate import CalibrationStage
 from guardrl.experiments.paired import PairedStage
-from guardrl.experiments.pipeline import (
+from guardrl.experiments.stages import (
     CollectStage,
     CriticStage,
     EvaluateStage,

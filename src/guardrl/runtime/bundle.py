@@ -34,7 +34,6 @@ import hashlib
 import io
 import json
 import os
-import sys
 import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -73,7 +72,6 @@ __all__ = [
     "BundledGuardrail",
     "FeatureSpec",
     "export_bundle",
-    "export_run",
     "load",
     "read_bundle",
 ]
@@ -572,49 +570,3 @@ def load(path: str | os.PathLike[str], task: Task | str | None = None,
 # --------------------------------------------------------------------------------------
 
 
-def export_run(task_name: str, run_dir: Path, training_seed: int = 0,
-               variant: str = "guardrail", out: Path | None = None) -> Path:
-    """Bundle the guard trained in ``run_dir`` (``online/seed<k>/`` + ``critic/critic.pt``).
-
-    The guard is assembled exactly as the evaluation does
-    (:func:`guardrl.experiments.pipeline.load_guard`)
-    with the task env's action box; ``out`` defaults to ``run_dir/guard.guardrl``.
-    """
-    from guardrl.experiments import pipeline
-    from guardrl.nominal.bc import box_bounds
-    from guardrl.tasks import make_task
-
-    if variant not in pipeline.VARIANTS:
-        raise ConfigError(f"export: variant must be one of {', '.join(pipeline.VARIANTS)}, "
-                          f"got {variant!r}")
-    task = make_task(task_name)
-    run_dir = Path(run_dir)
-    seed_dir = pipeline.online_dir(run_dir, training_seed)
-    reference = run_dir / "critic" / "critic.pt"
-    env = task.make_env()
-    try:
-        low, high = box_bounds(env)
-    finally:
-        env.close()
-    guard = pipeline.load_guard(task_name, seed_dir, reference, variant, low, high)
-    sources = [seed_dir / "critic.pt", seed_dir / "recovery.pt", seed_dir / "guard.json",
-               reference]
-    # the commands that trained the parts: the run's command.txt files, or the manifest of
-    # an exported demo folder (artifacts/TASK/MANIFEST.json)
-    manifest = run_dir / "MANIFEST.json"
-    commands: dict[str, str] = {}
-    if manifest.is_file():
-        commands.update(json.loads(manifest.read_text()).get("commands", {}))
-    for name, folder in (("critic", run_dir / "critic"), ("online", seed_dir)):
-        if (folder / "command.txt").is_file():
-            commands[name] = (folder / "command.txt").read_text().strip()
-    provenance = {
-        "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
-        "run_dir": str(run_dir), "training_seed": training_seed, "variant": variant,
-        "git_commit": pipeline.git_commit(),
-        "sha256": {str(p.relative_to(run_dir)): hashlib.sha256(p.read_bytes()).hexdigest()
-                   for p in sources if p.is_file()},
-        "commands": commands,
-    }
-    target = Path(out) if out is not None else run_dir / f"guard{SUFFIX}"
-    return export_bundle(target, guard, task, provenance=provenance)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -152,19 +152,13 @@ class GuardConfig:
             )
 
     def variant(self, name: str) -> GuardConfig:
-        """Copy switched to a thesis variant: ``full``, ``soft-only`` or ``recovery-only``."""
-        switches = {
-            "full": (True, True),
-            "soft-only": (True, False),
-            "recovery-only": (False, True),
-        }
-        key = name.strip().lower().replace("_", "-")
-        if key not in switches:
+        """Copy switched to one of :data:`VARIANTS` (``guardrail``, ``soft_only``,
+        ``recovery_only``, ``guardrail_warm``)."""
+        if name not in VARIANTS:
             raise ConfigError(
-                f"GuardConfig.variant: expected one of {', '.join(switches)}, got {name!r}"
+                f"GuardConfig.variant: expected one of {', '.join(VARIANTS)}, got {name!r}"
             )
-        soft, rec = switches[key]
-        return dataclasses.replace(self, soft_correction=soft, recovery=rec)
+        return dataclasses.replace(self, **VARIANTS[name])
 
 
 _ON_INVALID = ("raise", "stop", "recovery")
@@ -196,3 +190,13 @@ def _cfg_float(
             f"GuardConfig.{name} must be finite and in {left}{low:g}, {high:g}{right}, got {v}"
         )
 
+
+VARIANTS: dict[str, dict[str, Any]] = {
+    "guardrail": {"soft_correction": True, "recovery": True},
+    "soft_only": {"soft_correction": True, "recovery": False},
+    "recovery_only": {"soft_correction": False, "recovery": True},
+    "guardrail_warm": {"soft_correction": True, "recovery": True, "warm_start": True},
+}
+"""The one name of each guard variant: the ablations of Table 5.3 (switches of one guard) and
+the full guard with the warm start of Sec. 6.3 (:attr:`GuardConfig.warm_start`). Results
+rows, the CLI and :meth:`GuardConfig.variant` all use these names."""

@@ -174,7 +174,7 @@ class Guardrail:
         elif cfg.recovery:
             raise ConfigError(
                 "GuardConfig.recovery is True but no recovery actor was given; pass "
-                "recovery=... or use config.variant('soft-only')"
+                "recovery=... or use config.variant('soft_only')"
             )
         self.lock = RecoveryLock(1)
         """Hysteresis state of :meth:`decide` (one environment)."""

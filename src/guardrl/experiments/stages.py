@@ -1,0 +1,246 @@
+"""One frozen config dataclass per pipeline stage; its fields are the CLI flags of
+``guardrl STAGE TASK``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from guardrl.baselines.recovery_rl import RecoveryRLConfig
+from guardrl.data.collect import CollectConfig
+from guardrl.errors import ConfigError
+from guardrl.nominal.bc import (
+    BCConfig,
+)
+from guardrl.nominal.sac_her import SACHERConfig
+from guardrl.runtime.config import VARIANTS, GuardConfig
+from guardrl.training.critic import (
+    CriticConfig,
+)
+from guardrl.training.online import OnlineConfig
+from guardrl.training.recovery import RecoveryConfig
+
+
+@dataclass(frozen=True)
+class CollectStage:
+    """``guardrl collect TASK``: mixed-behaviour offline data with hard/soft labels."""
+
+    task: str
+    """Task name (``guardrl tasks`` lists them)."""
+    run_dir: Path
+    """Run folder; the dataset goes to ``run_dir/dataset``."""
+    collect: CollectConfig = field(default_factory=CollectConfig)
+    """Collection and label parameters."""
+    progress: bool = True
+    """Show progress bars."""
+
+
+@dataclass(frozen=True)
+class NominalStage:
+    """``guardrl train-nominal TASK``: train the nominal (behaviour cloning of the expert,
+    or SAC + HER for task success), freeze it, evaluate it."""
+
+    task: str
+    """Task name."""
+    run_dir: Path
+    """Run folder; the actor goes to ``run_dir/nominal/actor.pt``."""
+    bc: BCConfig = field(default_factory=BCConfig)
+    """Behaviour-cloning parameters (``kind = bc``)."""
+    kind: str = "bc"
+    """How the nominal is trained: ``bc`` (PointMaze, Meta-World) or ``sac_her`` (Panda,
+    Table B.5)."""
+    sac_her: SACHERConfig = field(default_factory=SACHERConfig)
+    """SAC + HER parameters (``kind = sac_her``)."""
+    eval_episodes: int = 100
+    """Held-out evaluation episodes (0 skips evaluation)."""
+    results_dir: Path | None = None
+    """Where to write ``<task>/nominal.json`` + ``.md`` (None: only the run folder)."""
+    progress: bool = True
+    """Show progress bars."""
+
+
+@dataclass(frozen=True)
+class CriticStage:
+    """``guardrl train-critic TASK``: offline IQL-style critic, then held-out quality."""
+
+    task: str
+    """Task name."""
+    run_dir: Path
+    """Run folder; reads ``run_dir/dataset``, writes ``run_dir/critic/``."""
+    critic: CriticConfig
+    """Critic architecture and training parameters (Table B.1)."""
+    holdout_fraction: float = 0.2
+    """Fraction of episodes held out for the quality report."""
+    event_horizon: int = 5
+    """K: the quality event is 'a hard frame among s_t … s_{t+K}'."""
+    shuffled_control: bool = True
+    """Also train on shuffled labels, as a sanity floor for the quality figures."""
+    results_dir: Path | None = None
+    """Where to write ``<task>/critic_quality.json`` + ``.md`` (None: only the run folder)."""
+    progress: bool = True
+    """Show progress bars."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.holdout_fraction < 1.0:
+            raise ConfigError(
+                f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}"
+            )
+        if self.event_horizon < 0:
+            raise ConfigError(f"event_horizon must be ≥ 0, got {self.event_horizon}")
+
+
+@dataclass(frozen=True)
+class OnlineStage:
+    """``guardrl train-guard TASK``: online guardrail learning from the offline critic."""
+
+    task: str
+    """Task name."""
+    run_dir: Path
+    """Run folder; reads dataset/, nominal/, critic/; writes ``online/seed<seed>/``."""
+    online: OnlineConfig
+    """Online learning parameters (Table B.2)."""
+    guard: GuardConfig
+    """Guard cascade parameters (Table B.3)."""
+    recovery: RecoveryConfig
+    """Recovery Actor parameters (Table B.4)."""
+    progress: bool = True
+    """Show progress bars."""
+
+
+@dataclass(frozen=True)
+class EvaluateStage:
+    """``guardrl evaluate TASK``: Nominal and each guard variant on identical held-out seeds."""
+
+    task: str
+    """Task name."""
+    run_dir: Path
+    """Run folder with nominal/ and online/seed<k>/ for each training seed."""
+    training_seeds: tuple[int, ...] = (0, 1, 2)
+    """Online-training seeds to evaluate (mean and std over them)."""
+    episodes: int = 100
+    """Held-out evaluation episodes per training seed (the same seeds for every method)."""
+    methods: tuple[str, ...] = ("nominal", "guardrail", "soft_only", "recovery_only")
+    """Rows to evaluate: nominal and any of the guard variants."""
+    results_dir: Path | None = None
+    """Where to write ``<task>/<protocol>.json`` + ``.md`` + figures (None: run folder only)."""
+    protocol: str = "guardrail"
+    """Name of the results file (``guardrail``, ``narrow_wall``, ``perturbed``, …)."""
+    perturb: bool = False
+    """Velocity-perturbation stress test (Sec. 5.1.2.2): forced pushes toward the nearest
+    wall, with 10-step post-perturbation survival reported as ``survival_10``."""
+    progress: bool = True
+    """Show progress bars."""
+
+    def __post_init__(self) -> None:
+        unknown = [m for m in self.methods if m not in ("nominal", "dwa", *VARIANTS)
+                   and not _is_recovery_rl(m)]
+        if unknown:
+            raise ConfigError(f"unknown methods {sorted(unknown)}; choose from nominal, dwa, "
+                              f"{', '.join(VARIANTS)}, recovery_rl, recovery_rl_eps<x>")
+        if self.episodes < 1 or not self.training_seeds:
+            raise ConfigError("evaluate needs episodes ≥ 1 and at least one training seed")
+
+
+def _is_recovery_rl(method: str) -> bool:
+    if method == "recovery_rl":
+        return True
+    if method.startswith("recovery_rl_eps"):
+        try:
+            return 0.0 <= float(method.removeprefix("recovery_rl_eps")) <= 1.0
+        except ValueError:
+            return False
+    return False
+
+
+@dataclass(frozen=True)
+class LatencyStage:
+    """``guardrl bench-latency TASK``: per-decision wall time of a trained guard, one thread."""
+
+    task: str
+    """Task name."""
+    run_dir: Path
+    """Run folder with a trained guard in ``online/seed<training_seed>/``."""
+    training_seed: int = 0
+    """Which trained guard to time."""
+    states: int = 3000
+    """Guard inputs recorded from a guarded evaluation (held-out seeds) to decide on."""
+    reference_states: int = 300
+    """States of the forced soft path also decided by the torch-autograd reference path."""
+    batch_sizes: tuple[int, ...] = (1, 16, 64, 256)
+    """Numbers N of environments decided in one ``decide_batch`` call (throughput)."""
+    results_dir: Path | None = None
+    """Where results go: ``<task>/latency.json`` + ``.md`` (None: print only)."""
+    json: bool = False
+    """Write ``latency.json`` + ``.md`` at the top of ``results_dir`` instead (the figure the
+    README quotes for the real-time budget)."""
+
+    def __post_init__(self) -> None:
+        if self.states < 1 or self.reference_states < 0:
+            raise ConfigError(f"states must be >= 1 and reference_states >= 0, got "
+                              f"{self.states} and {self.reference_states}")
+        if not self.batch_sizes or min(self.batch_sizes) < 1:
+            raise ConfigError(f"batch_sizes must be >= 1, got {self.batch_sizes}")
+
+
+@dataclass(frozen=True)
+class ReproduceStage:
+    """``guardrl reproduce TASK``: every stage from data collection to figures, resumable.
+
+    Stages whose artifacts already exist are skipped; an interrupted online run resumes
+    from its checkpoint. Budgets default to the presets (the thesis's values).
+    """
+
+    task: str
+    """Task name."""
+    run_dir: Path
+    """Run folder for every stage's artifacts."""
+    training_seeds: tuple[int, ...] = (0, 1, 2)
+    """Online-training seeds."""
+    online_steps: int = 100_000
+    """Online interaction steps per training seed (Table B.2: 100,000)."""
+    nominal_steps: int | None = None
+    """SAC + HER training steps of an RL-trained nominal (None: the preset's, Table B.5)."""
+    episodes: int = 100
+    """Held-out evaluation episodes per training seed."""
+    recovery_rl_steps: int | None = None
+    """Online steps of the Recovery RL baseline where reproduce trains it (Meta-World;
+    None: the preset's)."""
+    results_dir: Path = Path("results")
+    """Where the results JSON, tables and figures go."""
+    progress: bool = True
+    """Show progress bars."""
+
+
+@dataclass(frozen=True)
+class RecoveryRLStage:
+    """``guardrl train-recovery-rl TASK``: the Recovery RL baseline (Table C.2), resumable."""
+
+    task: str
+    """Task name."""
+    run_dir: Path
+    """Run folder; reads dataset/ and nominal/, writes ``recovery_rl/seed<seed>/``."""
+    recovery_rl: RecoveryRLConfig = field(default_factory=RecoveryRLConfig)
+    """Recovery RL parameters (Table C.2)."""
+    progress: bool = True
+    """Show progress bars."""
+
+
+@dataclass(frozen=True)
+class RobustnessStage:
+    """``guardrl robustness TASK``: Nominal vs Guardrail under sensor/actuator faults and
+    compromised nominals (collision-seeking, random, 20% of episodes hijacked)."""
+
+    task: str
+    """Task name."""
+    run_dir: Path
+    """Run folder with nominal/, critic/ and online/seed<training_seed>/."""
+    results_dir: Path = Path("results")
+    """Where ``<task>/robustness.json`` + ``.md`` + ``.png`` go."""
+    training_seed: int = 0
+    """Which trained guard to test."""
+    episodes: int = 100
+    """Held-out episodes per condition (the same seeds for every condition and method)."""
+    progress: bool = True
+    """Show progress bars."""
+
+
