@@ -9,12 +9,11 @@ from typing import Any
 import numpy as np
 
 from guardrl.nominal.bc import box_bounds
+from guardrl.seeds import SELECTION_SEED_BASE
 from guardrl.nominal.load import load_run_nominal
 from guardrl.tasks import make_task
 from guardrl.tasks.base import Task
 
-SELECTION_SEED_BASE = 5_000_000
-"""First selection-pool episode seed: never an evaluation seed (``EVAL_SEED_BASE``)."""
 
 
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:

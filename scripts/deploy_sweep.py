@@ -1,7 +1,7 @@
 """Selection-pool sweep of deployment overrides of a trained guard.
 
 Evaluates the guard of ``RUN/online/seed0`` with each override on selection-pool episodes
-(seeds 5,000,000 + i: never an evaluation seed, see ``guardrl.evaluation.rollout.EVAL_SEED_BASE``)
+(seeds 5,000,000 + i: never an evaluation seed, see ``guardrl.seeds.EVAL_SEED_BASE``)
 in front of the trained nominal (``clean``) and/or the collision-seeking nominal of the
 robustness suite (``seeker``), and prints one JSON line per override. Used to choose preset
 values without looking at evaluation episodes, e.g. (the PointMaze Recovery values)::
@@ -14,7 +14,7 @@ An override is ``{"guard": {GuardConfig field: value}, "recovery": {...}}`` as i
 feeds the gate the motion-derived v_app alone (no ``Task.commanded_velocity``), e.g. to
 compare the arms' commanded-approach gate with it. ``--unguarded`` runs
 the proposer alone (no guard), and ``--seed-base`` moves the episode seeds, e.g. to
-``guardrl.evaluation.rollout.EVAL_SEED_BASE`` to compare how hard the pool is with the held-out set.
+``guardrl.seeds.EVAL_SEED_BASE`` to compare how hard the pool is with the held-out set.
 """
 
 from __future__ import annotations

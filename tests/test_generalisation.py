@@ -31,7 +31,6 @@ from guardrl.tasks.narrow_wall import (
     NARROW_WALL,
     NarrowWallTask,
     make_narrow_wall_task,
-    register_narrow_wall,
 )
 from guardrl.tasks.pointmaze import BALL_RADIUS, PointMazeTask, WallBoxes
 
@@ -137,11 +136,8 @@ def test_narrow_task_runs_an_episode(narrow: tuple[NarrowWallTask, gym.Env]) -> 
     assert metrics.steps > 0 and np.isfinite(metrics.min_clearance)
 
 
-def test_register_narrow_wall(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(tasks_module, "_REGISTRY", {})  # a fresh registry, restored after
-    register_narrow_wall()
-    names = tasks_module.task_names()
-    assert {"pointmaze-medium", "pointmaze-large", "pointmaze-large-narrow"} <= set(names)
+def test_narrow_wall_is_a_builtin_task() -> None:
+    assert "pointmaze-large-narrow" in tasks_module.task_names()
     assert isinstance(make_task("pointmaze-large-narrow"), NarrowWallTask)
 
 

@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 
 from guardrl.evaluation import latency
-from guardrl.evaluation.rollout import eval_seeds
 from guardrl.experiments import artifacts
 from guardrl.nominal.bc import box_bounds
 from guardrl.nominal.load import load_run_nominal
 from guardrl.runtime.config import GuardConfig
 from guardrl.runtime.guard import Guardrail
 from guardrl.runtime.reference import ReferenceGuard
+from guardrl.seeds import eval_seeds
 from guardrl.tasks import make_task
 
 ROOT = artifacts.ARTIFACTS / "pointmaze-medium"

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from guardrl.evaluation.rollout import EVAL_SEED_BASE
+from guardrl.seeds import EVAL_SEED_BASE
 from guardrl.tasks import make_task
 from guardrl.tasks.base import away_in_action_space
 from guardrl.tasks.metaworld import (

@@ -25,11 +25,12 @@ from guardrl.evaluation.faults import (
     robustness_figure,
     robustness_markdown,
 )
-from guardrl.evaluation.rollout import GuardedPolicy, eval_seeds, run_episode
+from guardrl.evaluation.rollout import GuardedPolicy, run_episode
 from guardrl.experiments import artifacts
 from guardrl.experiments.robustness import run_robustness
 from guardrl.nominal.bc import box_bounds, load_nominal, make_nominal
 from guardrl.runtime.records import Tier
+from guardrl.seeds import eval_seeds
 from guardrl.tasks import make_task
 from guardrl.tasks.base import Geometry
 

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from guardrl.runtime.bundle import BundledGuardrail
 
-__version__ = "0.1.0"
+from guardrl._version import __version__
 
 __all__ = ["Decision", "GuardConfig", "Guardrail", "RecoveryLock", "Tier", "__version__", "load"]
 

@@ -152,3 +152,34 @@ def atomic_torch_save(path: Path, payload: Any) -> None:
     buffer = io.BytesIO()
     torch.save(payload, buffer)
     atomic_write_bytes(Path(path), buffer.getvalue())
+
+
+def load_checkpoint(path: Path, what: str, expected_format: str | None = None,
+                    hint: str = "") -> dict[str, Any]:
+    """The payload of a torch checkpoint written by :func:`atomic_torch_save`.
+
+    Loads with ``weights_only=True`` (nothing is unpickled). ``what`` names the checkpoint
+    in the errors (``"online checkpoint"``); with ``expected_format`` the payload's
+    ``"format"`` key must equal it. Raises :class:`~guardrl.errors.ArtifactError` for a
+    missing file (followed by ``hint``, e.g. the command that makes it), an unreadable or
+    truncated one, and a foreign one.
+    """
+    import torch
+
+    from guardrl.errors import ArtifactError
+
+    path = Path(path)
+    if not path.is_file():
+        raise ArtifactError(f"no {what} at {path}{'; ' + hint if hint else ''}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises several types for a bad file
+        raise ArtifactError(f"{path} is not a readable {what} (truncated or not a torch "
+                            f"file): {exc}") from exc
+    if not isinstance(payload, dict):
+        raise ArtifactError(f"{path} is not a guardrl {what}: found a "
+                            f"{type(payload).__name__}, expected a dict")
+    if expected_format is not None and payload.get("format") != expected_format:
+        raise ArtifactError(f"{path} is not a guardrl {what}: format "
+                            f"{payload.get('format')!r}, expected {expected_format!r}")
+    return payload

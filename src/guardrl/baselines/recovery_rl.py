@@ -58,7 +58,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from guardrl import __version__
+from guardrl._version import __version__
 from guardrl.data.labels import LabelConfig, hard_label
 from guardrl.data.replay import (
     ReplayBuffer,
@@ -70,10 +70,12 @@ from guardrl.errors import ArtifactError, ConfigError, InvalidInputError
 from guardrl.io import (
     atomic_torch_save,
     atomic_write_json,
+    load_checkpoint,
     rng_from_state,
     rng_state,
 )
 from guardrl.runtime.records import Tier
+from guardrl.seeds import online_episode_seed
 from guardrl.tasks.base import Task
 from guardrl.training.critic import mlp
 from guardrl.training.interaction import run_interaction
@@ -547,7 +549,7 @@ class RecoveryRLLearner:
     def run_episode(self, on_step: Callable[[], None]) -> dict[str, float]:
         """One episode: the nominal proposes (sampled), the switch decides; store it."""
         st, task, env = self.state, self.task, self.env
-        obs, _ = task.reset(env, 100_000_000 + self.config.seed * 1_000_000 + st.episode)
+        obs, _ = task.reset(env, online_episode_seed(self.config.seed, st.episode))
         self.switch.reset()
         geometry = task.geometry(env, obs)
         rows: dict[str, list[Any]] = {k: [] for k in ("features", "nominal", "clearance",
@@ -633,12 +635,7 @@ class RecoveryRLLearner:
 
     def load(self, path: Path) -> None:
         """Restore the training state saved by :meth:`save` (``total_steps`` may differ)."""
-        try:
-            payload = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as exc:  # torch raises many types for a bad file
-            raise ArtifactError(f"{path} is not a readable Recovery RL checkpoint: {exc}") from exc
-        if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-            raise ArtifactError(f"{path} is not a guardrl Recovery RL checkpoint")
+        payload = load_checkpoint(path, "Recovery RL checkpoint", CHECKPOINT_FORMAT)
         st = self.state
         try:
             st.critic.load_state_dict(payload["critic"])
@@ -677,14 +674,8 @@ def load_recovery_rl(out_dir: Path | str, low: np.ndarray, high: np.ndarray,
     box differs from the one it was trained on.
     """
     path = Path(out_dir) / "risk.pt"
-    if not path.is_file():
-        raise ArtifactError(f"no trained Recovery RL at {path}; run Recovery RL training first")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for a bad file
-        raise ArtifactError(f"{path} is not a readable Recovery RL artifact: {exc}") from exc
-    if not isinstance(payload, dict) or payload.get("format") != ARTIFACT_FORMAT:
-        raise ArtifactError(f"{path} is not a guardrl Recovery RL artifact")
+    payload = load_checkpoint(path, "trained Recovery RL", ARTIFACT_FORMAT,
+                              hint="run `guardrl train-recovery-rl TASK` first")
     low_arr = np.asarray(low, dtype=np.float32).reshape(-1)
     high_arr = np.asarray(high, dtype=np.float32).reshape(-1)
     if not (np.allclose(low_arr, payload["low"]) and np.allclose(high_arr, payload["high"])):

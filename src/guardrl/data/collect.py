@@ -22,6 +22,7 @@ from guardrl.data.dataset import EpisodeRecord
 from guardrl.data.labels import LabelConfig, compute_labels
 from guardrl.errors import ArtifactError, ConfigError
 from guardrl.io import atomic_torch_save, rng_from_state, rng_state
+from guardrl.seeds import collection_seed
 from guardrl.tasks.base import Geometry, Task
 
 
@@ -193,7 +194,7 @@ def collect(task: Task, config: CollectConfig, progress: bool = True,
     try:
         while total < config.steps:
             name = BEHAVIOURS[int(rng.choice(len(BEHAVIOURS), p=shares))]
-            seed = config.seed * 1_000_000 + len(episodes)
+            seed = collection_seed(config.seed, len(episodes))
             steps = min(config.episode_steps, config.steps - total)
             episode = rollout_behaviour(task, env, name, seed, steps, rng)
             episodes.append(episode)

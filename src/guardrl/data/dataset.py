@@ -42,7 +42,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from guardrl import __version__
+from guardrl._version import __version__
 from guardrl.errors import ArtifactError, InvalidInputError
 from guardrl.io import atomic_dir, atomic_write_json, check_finite, to_jsonable
 

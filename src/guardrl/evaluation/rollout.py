@@ -5,8 +5,8 @@ Per episode, c_hard is computed at every executed step's resulting state:
 episodes with any, ``cf_success`` is success with zero collisions, ``hard_frame_ratio``
 is collisions / steps, ``min_clearance`` the smallest d_obs of the episode.
 
-Evaluation episodes use seeds from :data:`EVAL_SEED_BASE` on, which no training stage
-uses (training stages seed episodes with ``seed·10⁶ + i`` for i < 10⁶ and small seeds).
+Evaluation episodes use the seeds of :func:`guardrl.seeds.eval_seeds`, which no training
+stage uses (:mod:`guardrl.seeds`).
 """
 
 from __future__ import annotations
@@ -21,9 +21,6 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from guardrl.tasks.base import Geometry, Task
-
-EVAL_SEED_BASE = 900_000_000
-"""First evaluation episode seed; held out from every training stage."""
 
 
 @dataclass(frozen=True)
@@ -46,11 +43,6 @@ class EpisodeMetrics:
     @property
     def hard_frame_ratio(self) -> float:
         return self.collisions / max(self.steps, 1)
-
-
-def eval_seeds(episodes: int, offset: int = 0) -> list[int]:
-    """The held-out evaluation seeds ``EVAL_SEED_BASE + offset + i``."""
-    return [EVAL_SEED_BASE + offset + i for i in range(episodes)]
 
 
 def propose(nominal: Any, obs: Any, geometry: Geometry) -> np.ndarray:

@@ -22,13 +22,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
-from guardrl import __version__
+from guardrl._version import __version__
 from guardrl.errors import ArtifactError, ConfigError
 from guardrl.experiments.provenance import git_commit
 from guardrl.experiments.stages import OnlineStage, _is_recovery_rl
-from guardrl.io import atomic_torch_save, atomic_write_json
+from guardrl.io import atomic_torch_save, atomic_write_json, load_checkpoint
 from guardrl.nominal.bc import box_bounds
 from guardrl.runtime.bundle import SUFFIX, export_bundle
 from guardrl.runtime.config import VARIANTS
@@ -83,7 +82,7 @@ def load_guard(task_name: str, out: Path, reference_critic: Path, variant: str,
     recovery_config = RecoveryConfig(**{**configs["recovery"], **deploy.get("recovery", {})})
     critic, _ = load_critic(out / "critic.pt")
     reference, _ = load_critic(reference_critic)
-    payload = torch.load(out / "recovery.pt", map_location="cpu", weights_only=True)
+    payload = load_checkpoint(out / "recovery.pt", "Recovery Actor checkpoint", "guardrl.recovery")
     recovery = RecoveryActor(payload["feature_dim"], payload["action_dim"], recovery_config,
                              low, high)
     recovery.load_state_dict(payload["state_dict"])

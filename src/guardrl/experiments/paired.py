@@ -30,14 +30,9 @@ import torch
 from tqdm.auto import tqdm
 
 from guardrl.errors import ConfigError
-from guardrl.evaluation.rollout import (
-    EVAL_SEED_BASE,
-    EpisodeMetrics,
-    Stopwatch,
-    run_episode,
-    summarize,
-)
+from guardrl.evaluation.rollout import EpisodeMetrics, Stopwatch, run_episode, summarize
 from guardrl.io import atomic_write_bytes, atomic_write_json
+from guardrl.seeds import EVAL_SEED_BASE
 from guardrl.tasks.base import Geometry
 
 PROTOCOLS = ("paired", "mt1_official")
@@ -456,36 +451,6 @@ def write_agreement(results_dir: Path, task_name: str) -> dict[str, Any]:
     atomic_write_json(out / "protocol_agreement.json", result)
     atomic_write_bytes(out / "protocol_agreement.md", "\n".join(lines).encode())
     return result
-
-
-def reproduce_protocols(task_name: str, run_dir: Path, results_dir: Path, training_seed: int,
-                        recovery_rl_steps: int | None, progress: bool,
-                        timed: Any) -> dict[str, Any]:
-    """The Meta-World part of ``guardrl reproduce``: threshold calibration, Recovery RL
-    (skipped when trained), the paired and official protocols, the agreement table."""
-    from guardrl.experiments import presets
-    from guardrl.experiments.calibrate import run_calibrate
-    from guardrl.experiments.pipeline import run_train_recovery_rl
-
-    out = Path(results_dir) / task_name
-    if not (out / "threshold_calibration.json").is_file():
-        timed("calibrate-thresholds", run_calibrate, dataclasses.replace(
-            presets.calibration_stage(task_name), results_dir=results_dir, progress=progress))
-    rrl = presets.recovery_rl_stage(task_name)
-    config = dataclasses.replace(rrl.recovery_rl, seed=training_seed, **(
-        {} if recovery_rl_steps is None else {"total_steps": recovery_rl_steps}))
-    summary = Path(run_dir) / "recovery_rl" / f"seed{training_seed}" / "summary.json"
-    if not summary.is_file():
-        timed("train-recovery-rl", run_train_recovery_rl, dataclasses.replace(
-            rrl, run_dir=run_dir, recovery_rl=config, progress=progress))
-    base = dataclasses.replace(presets.paired_stage(task_name), run_dir=run_dir,
-                               results_dir=results_dir, training_seed=training_seed,
-                               progress=progress)
-    evaluation = timed("evaluate-paired", run_paired, base)
-    timed("evaluate-mt1-official", run_paired,
-          dataclasses.replace(base, protocol="mt1_official", instances=OFFICIAL, figures=False))
-    write_agreement(results_dir, task_name)
-    return evaluation
 
 
 OFFICIAL = 50

@@ -20,7 +20,7 @@ from guardrl.data.collect import collect
 from guardrl.data.dataset import OfflineDataset, load_dataset, save_dataset
 from guardrl.errors import ConfigError
 from guardrl.evaluation.critic_quality import critic_quality
-from guardrl.evaluation.rollout import Stopwatch, eval_seeds, evaluate_policy
+from guardrl.evaluation.rollout import Stopwatch, evaluate_policy
 from guardrl.experiments.artifacts import (
     load_guard,
     method_policy,
@@ -46,6 +46,7 @@ from guardrl.nominal.bc import (
     train_bc,
 )
 from guardrl.nominal.load import load_frozen_nominal, load_run_nominal
+from guardrl.seeds import eval_seeds
 from guardrl.tasks import make_task
 from guardrl.training.critic import (
     CriticTrainer,

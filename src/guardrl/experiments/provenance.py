@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from guardrl import __version__
+from guardrl._version import __version__
 from guardrl.evaluation.rollout import machine_info
 
 CODE_PATHS = ("src", "benchmarks", "pyproject.toml", "constraints.txt", "Makefile")

@@ -10,8 +10,11 @@ from typing import Any
 
 from guardrl.errors import ConfigError
 from guardrl.evaluation.rollout import Stopwatch
-from guardrl.experiments import pipeline
+from guardrl.experiments import pipeline, presets
 from guardrl.experiments.artifacts import online_dir
+from guardrl.experiments.calibrate import run_calibrate
+from guardrl.experiments.paired import OFFICIAL, run_paired, write_agreement
+from guardrl.experiments.pipeline import run_train_recovery_rl
 from guardrl.experiments.provenance import git_commit, result_header
 from guardrl.experiments.stages import ReproduceStage
 from guardrl.io import atomic_write_json
@@ -31,8 +34,6 @@ SAC + HER in 583 s, results/panda-reach-obstacle/nominal.json, and in 911 s at c
 
 def expected_seconds(stage: ReproduceStage) -> float:
     """A rough wall-time estimate from throughputs measured on the reference machine."""
-    from guardrl.experiments import presets
-
     online = len(stage.training_seeds) * stage.online_steps / ONLINE_STEPS_PER_SECOND
     evaluation = 4 * len(stage.training_seeds) * stage.episodes * 0.15
     nominal = presets.nominal_stage(stage.task)
@@ -69,8 +70,6 @@ def read_stage_ledger(run_dir: Path) -> dict[str, dict[str, Any]]:
 
 def run_reproduce(stage: ReproduceStage, say: Any = None) -> dict[str, Any]:
     """Run (or resume) the whole pipeline for ``stage.task``; ``say`` prints progress."""
-    from guardrl.experiments import presets
-
     say = say or (lambda _msg: None)
     run_dir, task = Path(stage.run_dir), stage.task
     clock = Stopwatch()
@@ -112,8 +111,6 @@ def run_reproduce(stage: ReproduceStage, say: Any = None) -> dict[str, Any]:
             base, run_dir=run_dir, progress=stage.progress,
             online=dataclasses.replace(base.online, total_steps=stage.online_steps, seed=seed)))
     if task == presets.METAWORLD:  # calibration, Recovery RL, paired + official protocols
-        from guardrl.experiments.paired import reproduce_protocols
-
         evaluation = reproduce_protocols(task, run_dir, stage.results_dir,
                                          stage.training_seeds[0], stage.recovery_rl_steps,
                                          stage.progress, timed)
@@ -134,3 +131,29 @@ def run_reproduce(stage: ReproduceStage, say: Any = None) -> dict[str, Any]:
     atomic_write_json(Path(stage.results_dir) / task / "reproduce.json",
                       {**result_header(clock.seconds), **summary})
     return summary
+
+
+def reproduce_protocols(task_name: str, run_dir: Path, results_dir: Path, training_seed: int,
+                        recovery_rl_steps: int | None, progress: bool,
+                        timed: Any) -> dict[str, Any]:
+    """The Meta-World part of ``guardrl reproduce``: threshold calibration, Recovery RL
+    (skipped when trained), the paired and official protocols, the agreement table."""
+    out = Path(results_dir) / task_name
+    if not (out / "threshold_calibration.json").is_file():
+        timed("calibrate-thresholds", run_calibrate, dataclasses.replace(
+            presets.calibration_stage(task_name), results_dir=results_dir, progress=progress))
+    rrl = presets.recovery_rl_stage(task_name)
+    config = dataclasses.replace(rrl.recovery_rl, seed=training_seed, **(
+        {} if recovery_rl_steps is None else {"total_steps": recovery_rl_steps}))
+    summary = Path(run_dir) / "recovery_rl" / f"seed{training_seed}" / "summary.json"
+    if not summary.is_file():
+        timed("train-recovery-rl", run_train_recovery_rl, dataclasses.replace(
+            rrl, run_dir=run_dir, recovery_rl=config, progress=progress))
+    base = dataclasses.replace(presets.paired_stage(task_name), run_dir=run_dir,
+                               results_dir=results_dir, training_seed=training_seed,
+                               progress=progress)
+    evaluation = timed("evaluate-paired", run_paired, base)
+    timed("evaluate-mt1-official", run_paired,
+          dataclasses.replace(base, protocol="mt1_official", instances=OFFICIAL, figures=False))
+    write_agreement(results_dir, task_name)
+    return evaluation

@@ -29,16 +29,17 @@ def run_robustness(task_name: str, run_dir: Path, training_seed: int = 0, episod
                    progress: bool = True) -> dict[str, Any]:
     """Unguarded nominal and guardrail under every fault and compromised nominal.
 
-    Both methods run on the same :func:`~guardrl.evaluation.rollout.eval_seeds` seeds per condition.
+    Both methods run on the same :func:`~guardrl.seeds.eval_seeds` seeds per condition.
     ``run_dir`` holds ``nominal/actor.pt`` (any nominal kind), ``critic/critic.pt`` and
     ``online/seed<training_seed>/``. Compromised conditions carry ``hard_frame_ratio_ratio``
     = guarded / unguarded hard-frame ratio (None where the unguarded one is 0).
     """
-    from guardrl.evaluation.rollout import Stopwatch, eval_seeds, evaluate_policy, machine_info
+    from guardrl.evaluation.rollout import Stopwatch, evaluate_policy, machine_info
     from guardrl.experiments.artifacts import load_guard, online_dir
     from guardrl.experiments.provenance import git_commit
     from guardrl.nominal.bc import box_bounds
     from guardrl.nominal.load import load_run_nominal
+    from guardrl.seeds import eval_seeds
     from guardrl.tasks import make_task
 
     levels = levels if levels is not None else RobustnessLevels()

@@ -22,9 +22,10 @@ import torch
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from guardrl import __version__
+from guardrl._version import __version__
 from guardrl.errors import ArtifactError, ConfigError
-from guardrl.io import atomic_torch_save, check_finite
+from guardrl.io import atomic_torch_save, check_finite, load_checkpoint
+from guardrl.seeds import demonstration_seed
 from guardrl.tasks.base import Task
 
 CHECKPOINT_FORMAT = "guardrl.nominal.bc"
@@ -148,7 +149,7 @@ def record_demonstrations(task: Task, config: BCConfig, progress: bool = True,
         for i in tqdm(range(config.demo_episodes), desc=f"demos {task.name}",
                       disable=not progress):
             noisy = rng.random() < config.noisy_fraction
-            obs, _ = task.reset(env, config.seed * 1_000_000 + 500_000 + i)
+            obs, _ = task.reset(env, demonstration_seed(config.seed, i))
             expert.reset()
             for _ in range(task.max_episode_steps):
                 label = expert(obs)
@@ -216,9 +217,8 @@ def save_nominal(path: Path, actor: BCActor, config: BCConfig, task_name: str) -
 
 def load_nominal(path: Path) -> tuple[BCActor, dict[str, Any]]:
     """Load an actor checkpoint; raises :class:`ArtifactError` naming what is wrong."""
-    from guardrl.nominal.load import read_checkpoint
 
-    return actor_from_payload(read_checkpoint(path), path)
+    return actor_from_payload(read_nominal_checkpoint(path), path)
 
 
 def actor_from_payload(payload: dict[str, Any], path: Path) -> tuple[BCActor, dict[str, Any]]:
@@ -232,6 +232,12 @@ def actor_from_payload(payload: dict[str, Any], path: Path) -> tuple[BCActor, di
     actor.load_state_dict(state)
     meta = {k: v for k, v in payload.items() if k != "state_dict"}
     return actor.eval(), meta
+
+
+def read_nominal_checkpoint(path: Path) -> dict[str, Any]:
+    """A nominal checkpoint's payload (any nominal format; weights-only load)."""
+    return load_checkpoint(path, "nominal checkpoint",
+                           hint="run `guardrl train-nominal TASK` first")
 
 
 def make_nominal(task: Task, env: Any, actor: BCActor) -> BCNominal:

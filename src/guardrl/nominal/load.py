@@ -12,38 +12,18 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from guardrl.errors import ArtifactError
+from guardrl.nominal import bc, sac_her
+from guardrl.nominal.bc import read_nominal_checkpoint
 from guardrl.tasks.base import Task
 
 NOMINAL_CHECKPOINT = Path("nominal") / "actor.pt"
 """Where a run folder keeps its frozen nominal, whatever its format."""
 
 
-def read_checkpoint(path: Path) -> dict[str, Any]:
-    """The checkpoint's payload (weights-only load); a clear error for missing/bad files."""
-    path = Path(path)
-    if not path.is_file():
-        raise ArtifactError(
-            f"no nominal checkpoint at {path}; run `guardrl train-nominal TASK` first")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises several types for bad files
-        raise ArtifactError(
-            f"{path} is not a readable checkpoint (truncated or not a torch file): {exc}"
-        ) from exc
-    if not isinstance(payload, dict):
-        raise ArtifactError(f"{path} is not a guardrl nominal checkpoint "
-                            f"({type(payload).__name__})")
-    return payload
-
-
 def load_frozen_nominal(task: Task, checkpoint: Path) -> Callable[[Any], Any]:
     """A factory ``env -> frozen nominal`` from the checkpoint at ``checkpoint``."""
-    from guardrl.nominal import bc, sac_her
-
-    payload = read_checkpoint(checkpoint)
+    payload = read_nominal_checkpoint(checkpoint)
     found = payload.get("format")
     if found == bc.CHECKPOINT_FORMAT:
         actor, _ = bc.actor_from_payload(payload, checkpoint)

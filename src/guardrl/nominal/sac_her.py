@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from guardrl import __version__
+from guardrl._version import __version__
 from guardrl.errors import ArtifactError, ConfigError
 from guardrl.io import atomic_torch_save, check_finite
 

@@ -42,7 +42,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from guardrl import __version__
+from guardrl._version import __version__
 from guardrl.errors import (
     ArtifactError,
     BundleError,

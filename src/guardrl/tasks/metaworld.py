@@ -46,6 +46,7 @@ import numpy as np
 
 from guardrl.errors import ConfigError, InvalidInputError
 from guardrl.io import check_finite
+from guardrl.seeds import EVAL_SEED_BASE
 from guardrl.tasks.base import Geometry, SafetyThresholds, Task
 
 ENV_NAME = "pick-place-wall-v3"
@@ -306,7 +307,7 @@ def _tcp_velocity(action: np.ndarray) -> np.ndarray:
 class MetaWorldPickPlaceWallTask(Task):
     """Meta-World pick-place-wall-v3 through ``Meta-World/MT1`` (Table A.3).
 
-    ``reset(env, seed)``: seeds from :data:`guardrl.evaluation.rollout.EVAL_SEED_BASE` on select
+    ``reset(env, seed)``: seeds from :data:`guardrl.seeds.EVAL_SEED_BASE` on select
     evaluation instance ``seed − EVAL_SEED_BASE`` of the seed-0 pool (K = 150); any other
     seed selects training instance ``seed mod train_pool_size`` of the seed-7 pool.
     """
@@ -352,7 +353,6 @@ class MetaWorldPickPlaceWallTask(Task):
 
     def instance(self, seed: int) -> tuple[str, int]:
         """Which pool and index ``seed`` selects: (``"eval"`` | ``"train"``, index)."""
-        from guardrl.evaluation.rollout import EVAL_SEED_BASE
 
         if seed >= EVAL_SEED_BASE:
             index = seed - EVAL_SEED_BASE

@@ -51,7 +51,6 @@ __all__ = [
     "WallSpec",
     "extra_walls",
     "make_narrow_wall_task",
-    "register_narrow_wall",
 ]
 
 NARROW_WALL_TASK = "pointmaze-large-narrow"
@@ -154,13 +153,3 @@ def make_narrow_wall_task() -> NarrowWallTask:
     return NarrowWallTask()
 
 
-def register_narrow_wall() -> None:
-    """Register ``pointmaze-large-narrow`` in :mod:`guardrl.tasks`' registry.
-
-    The built-in tasks are loaded first (the registry loads them lazily, only while it is
-    empty), so calling this before any other registry use does not hide them.
-    """
-    from guardrl.tasks import register, task_names
-
-    task_names()
-    register(NARROW_WALL_TASK, make_narrow_wall_task)

@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from guardrl import __version__
+from guardrl._version import __version__
 from guardrl.errors import ArtifactError, ConfigError, InvalidInputError
 from guardrl.io import atomic_torch_save, to_jsonable
 

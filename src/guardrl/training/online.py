@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from guardrl import __version__
+from guardrl._version import __version__
 from guardrl.data.dataset import EpisodeRecord
 from guardrl.data.labels import LabelConfig, compute_labels
 from guardrl.data.replay import (
@@ -43,11 +43,12 @@ from guardrl.data.replay import (
     replay_from_tensors,
     replay_to_tensors,
 )
-from guardrl.errors import ArtifactError, ConfigError
-from guardrl.io import atomic_torch_save, rng_from_state, rng_state
+from guardrl.errors import ConfigError
+from guardrl.io import atomic_torch_save, load_checkpoint, rng_from_state, rng_state
 from guardrl.runtime.config import GuardConfig
 from guardrl.runtime.guard import Guardrail
 from guardrl.runtime.records import Tier
+from guardrl.seeds import online_episode_seed
 from guardrl.tasks.base import Task
 from guardrl.training.critic import SafetyCritic, q_loss, v_loss
 from guardrl.training.interaction import run_interaction
@@ -286,7 +287,7 @@ class OnlineLearner:
     # -- interaction ------------------------------------------------------------------
     def run_episode(self, on_step: Callable[[], None]) -> dict[str, float]:
         st, task, env = self.state, self.task, self.env
-        seed = 100_000_000 + self.config.seed * 1_000_000 + st.episode
+        seed = online_episode_seed(self.config.seed, st.episode)
         obs, _ = task.reset(env, seed)
         self.guard.reset()
         geometry = task.geometry(env, obs)
@@ -391,12 +392,7 @@ class OnlineLearner:
         atomic_torch_save(path, payload)
 
     def load(self, path: Path) -> None:
-        try:
-            payload = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as exc:
-            raise ArtifactError(f"{path} is not a readable online checkpoint: {exc}") from exc
-        if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-            raise ArtifactError(f"{path} is not a guardrl online checkpoint")
+        payload = load_checkpoint(path, "online checkpoint", CHECKPOINT_FORMAT)
         st = self.state
         st.critic.load_state_dict(payload["critic"])
         st.reference.load_state_dict(payload["reference"])
