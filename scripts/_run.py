@@ -9,11 +9,10 @@ from typing import Any
 import numpy as np
 
 from guardrl.nominal.bc import box_bounds
+from guardrl.nominal.load import run_nominal_factory
 from guardrl.seeds import SELECTION_SEED_BASE
-from guardrl.nominal.load import load_run_nominal
 from guardrl.tasks import make_task
 from guardrl.tasks.base import Task
-
 
 
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
@@ -37,4 +36,4 @@ def open_run(args: argparse.Namespace) -> tuple[Task, Any, np.ndarray, np.ndarra
         task.commanded_velocity = lambda nominal_action: None  # type: ignore[method-assign]
     env = task.make_env()
     low, high = box_bounds(env)
-    return task, env, low, high, load_run_nominal(task, args.run_dir)(env)
+    return task, env, low, high, run_nominal_factory(task, args.run_dir)(env)

@@ -12,8 +12,8 @@ from __future__ import annotations
 import argparse
 import json
 
-from guardrl.seeds import EVAL_SEED_BASE
 from guardrl.evaluation.rollout import run_episode, summarize
+from guardrl.seeds import EVAL_SEED_BASE
 from guardrl.tasks import make_task
 
 

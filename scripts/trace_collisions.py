@@ -23,8 +23,8 @@ import json
 import numpy as np
 from _run import add_run_arguments, open_run
 
-from guardrl.evaluation.rollout import propose
 from guardrl.experiments.artifacts import load_guard, online_dir
+from guardrl.nominal import propose
 
 
 def main() -> None:

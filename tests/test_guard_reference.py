@@ -14,7 +14,7 @@ import pytest
 from guardrl.evaluation import latency
 from guardrl.experiments import artifacts
 from guardrl.nominal.bc import box_bounds
-from guardrl.nominal.load import load_run_nominal
+from guardrl.nominal.load import run_nominal_factory
 from guardrl.runtime.config import GuardConfig
 from guardrl.runtime.guard import Guardrail
 from guardrl.runtime.reference import ReferenceGuard
@@ -33,7 +33,7 @@ def recorded() -> tuple[Guardrail, latency.RecordedStates, np.ndarray, np.ndarra
     guard = artifacts.load_guard(task.name, ROOT / "online" / "seed0",
                                  ROOT / "critic" / "critic.pt", "guardrail", low, high)
     try:
-        nominal = load_run_nominal(task, ROOT)(env)
+        nominal = run_nominal_factory(task, ROOT)(env)
         states = latency.record_states(task, env, nominal, guard, eval_seeds(40, offset=700), 2000)
     finally:
         env.close()

@@ -245,7 +245,7 @@ def test_paired_rows_start_from_the_identical_state(tiny_mw_run, tmp_path) -> No
     """The nominal row of the paired protocol is deterministic: it equals a plain reset."""
     from guardrl.evaluation.rollout import run_episode
     from guardrl.experiments.paired import PairedStage, run_paired
-    from guardrl.nominal.load import load_run_nominal
+    from guardrl.nominal.load import run_nominal_factory
 
     run_paired(PairedStage(task=TASK, run_dir=tiny_mw_run, instances=2, bootstrap=10,
                            results_dir=tmp_path, progress=False, figures=False,
@@ -253,7 +253,7 @@ def test_paired_rows_start_from_the_identical_state(tiny_mw_run, tmp_path) -> No
     rows = json.loads((tmp_path / TASK / "paired.json").read_text())["per_episode"]["nominal"]
     task = make_task(TASK)
     env = task.make_env()
-    nominal = load_run_nominal(task, tiny_mw_run)(env)
+    nominal = run_nominal_factory(task, tiny_mw_run)(env)
     plain = run_episode(task, env, nominal, EVAL_SEED_BASE + 1)
     env.close()
     assert rows[1]["collisions"] == plain.collisions and rows[1]["steps"] == plain.steps

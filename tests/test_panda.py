@@ -229,7 +229,7 @@ def test_plates_are_physical_and_snapshots_replay(task, env) -> None:  # type: i
 
 
 def test_sac_her_trains_resumes_and_freezes(task, tmp_path) -> None:  # type: ignore[no-untyped-def]
-    from guardrl.nominal.load import load_frozen_nominal
+    from guardrl.nominal.load import nominal_factory
     from guardrl.nominal.sac_her import SACHERConfig, save_sac_her, train_sac_her
 
     config = SACHERConfig(total_steps=240, learning_starts=210, checkpoint_every=120,
@@ -242,7 +242,7 @@ def test_sac_her_trains_resumes_and_freezes(task, tmp_path) -> None:  # type: ig
     save_sac_her(tmp_path / "actor.pt", model, longer, task.name)
     env = task.make_env()
     try:
-        nominal = load_frozen_nominal(task, tmp_path / "actor.pt")(env)
+        nominal = nominal_factory(task, tmp_path / "actor.pt")(env)
         obs, _ = task.reset(env, 5)
         action = nominal(obs)
         expected, _ = model.predict(goal_dict(obs), deterministic=True)
@@ -254,7 +254,7 @@ def test_sac_her_trains_resumes_and_freezes(task, tmp_path) -> None:  # type: ig
         env.close()
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ArtifactError):
-        load_frozen_nominal(task, tmp_path / "bad.pt")
+        nominal_factory(task, tmp_path / "bad.pt")
 
 
 def test_every_stage_runs_on_pybullet(tmp_path) -> None:  # type: ignore[no-untyped-def]

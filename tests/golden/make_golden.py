@@ -28,16 +28,11 @@ import golden_api  # noqa: E402
 
 def record_states(episodes: int = 6, seed0: int = 777_000) -> dict[str, np.ndarray]:
     """Inputs (features, nominal action, clearance, gate approach) along nominal rollouts."""
+    from guardrl.nominal.load import run_nominal_factory
     from guardrl.tasks import make_task
-
-    try:
-        from guardrl.nominal.load import load_run_nominal as loader
-    except ImportError:  # after the layout change
-        from guardrl.nominal import load_run_nominal as loader  # type: ignore[no-redef]
     task = make_task("pointmaze-medium")
     env = task.make_env()
-    nominal = loader(task, golden_api.ARTIFACT_RUN)
-    nominal = nominal(env) if not hasattr(nominal, "batch") and callable(nominal) else nominal
+    nominal = run_nominal_factory(task, golden_api.ARTIFACT_RUN)(env)
     rows: dict[str, list] = {"features": [], "nominal": [], "clearance": [], "approach": [],
                              "episode": []}
     for e in range(episodes):

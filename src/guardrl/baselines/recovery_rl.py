@@ -74,12 +74,13 @@ from guardrl.io import (
     rng_from_state,
     rng_state,
 )
+from guardrl.nominal import propose, sample_action
 from guardrl.runtime.records import Tier
+from guardrl.runtime.step import guarded_step
 from guardrl.seeds import online_episode_seed
 from guardrl.tasks.base import Task
 from guardrl.training.critic import mlp
 from guardrl.training.interaction import run_interaction
-from guardrl.training.online import NominalFn
 
 __all__ = [
     "ARTIFACT_FORMAT",
@@ -459,7 +460,7 @@ class RecoveryRLLearner:
     def __init__(self, task: Task, nominal: Any, offline: Mapping[str, np.ndarray],
                  labels: LabelConfig, config: RecoveryRLConfig, env: Any) -> None:
         self.task, self.env, self.labels, self.config = task, env, labels, config
-        self.nominal = NominalFn(nominal)
+        self.nominal = nominal
         space = env.action_space
         self.low = np.asarray(space.low, dtype=np.float32).reshape(-1)
         self.high = np.asarray(space.high, dtype=np.float32).reshape(-1)
@@ -546,6 +547,10 @@ class RecoveryRLLearner:
             self.state.pretrain_updates += 1
 
     # -- interaction ------------------------------------------------------------------
+    def _greedy(self, obs: Any) -> np.ndarray:
+        """a_nom: the nominal's greedy proposal (float32), recorded for the targets."""
+        return np.asarray(propose(self.nominal, obs), dtype=np.float32)
+
     def run_episode(self, on_step: Callable[[], None]) -> dict[str, float]:
         """One episode: the nominal proposes (sampled), the switch decides; store it."""
         st, task, env = self.state, self.task, self.env
@@ -558,10 +563,10 @@ class RecoveryRLLearner:
         recovery, terminated, success = 0, False, False
         for _ in range(task.max_episode_steps):
             features = task.features(geometry)
-            self._record(rows, features, self.nominal.greedy(obs), geometry)
-            proposed = self.nominal.sample(obs, st.rng)
-            action, decision = self.switch.decide(features, proposed, geometry.clearance,
-                                                  geometry.approach_speed)
+            self._record(rows, features, self._greedy(obs), geometry)
+            proposed = sample_action(self.nominal, obs, st.rng)
+            action, decision, _, _ = guarded_step(task, self.switch, geometry, proposed,
+                                                  features)
             recovery += int(decision.tier == Tier.RECOVERY)
             obs, _, terminated, truncated, info = env.step(action)
             success = success or bool(task.is_success(info))
@@ -571,7 +576,7 @@ class RecoveryRLLearner:
             on_step()
             if terminated or truncated or st.step >= self.config.total_steps:
                 break
-        self._record(rows, task.features(geometry), self.nominal.greedy(obs), geometry)
+        self._record(rows, task.features(geometry), self._greedy(obs), geometry)
         hard = self._store(rows, np.asarray(actions, dtype=np.float32), bool(terminated))
         st.episode += 1
         return {"collisions": float(hard[1:].sum()), "steps": float(len(actions)),

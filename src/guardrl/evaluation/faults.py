@@ -49,7 +49,8 @@ import numpy as np
 
 from guardrl.errors import ConfigError
 from guardrl.evaluation.perturb import push_action
-from guardrl.evaluation.rollout import GuardedPolicy, propose
+from guardrl.evaluation.rollout import GuardedPolicy
+from guardrl.nominal import propose
 from guardrl.tasks.base import Geometry, Task
 
 __all__ = [

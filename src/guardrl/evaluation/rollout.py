@@ -20,6 +20,8 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
+from guardrl.nominal import propose
+from guardrl.runtime.step import guarded_step
 from guardrl.tasks.base import Geometry, Task
 
 
@@ -43,13 +45,6 @@ class EpisodeMetrics:
     @property
     def hard_frame_ratio(self) -> float:
         return self.collisions / max(self.steps, 1)
-
-
-def propose(nominal: Any, obs: Any, geometry: Geometry) -> np.ndarray:
-    """A nominal's proposal: ``nominal.act(obs, geometry)`` when it has one (e.g. a scripted
-    policy that reads the geometry), else ``nominal(obs)``."""
-    act = getattr(nominal, "act", None)
-    return np.asarray(act(obs, geometry) if callable(act) else nominal(obs))
 
 
 class GuardedPolicy:
@@ -80,9 +75,7 @@ class GuardedPolicy:
 
     def decide(self, proposal: np.ndarray, geometry: Geometry) -> np.ndarray:
         """The guard's action for ``proposal`` given the geometry it is shown; counts it."""
-        approach = self.task.gate_approach(geometry.approach_speed, geometry.away, proposal)
-        action, decision = self.guard.decide(self.task.features(geometry), proposal,
-                                             geometry.clearance, approach)
+        action, decision, _, _ = guarded_step(self.task, self.guard, geometry, proposal)
         tier = decision.tier
         self.last_tier = int(tier)
         if tier in (self._soft, self._rejected):

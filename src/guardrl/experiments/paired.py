@@ -182,7 +182,7 @@ def run_paired(stage: PairedStage) -> dict[str, Any]:
     """Run one protocol; write ``<protocol>.json`` / ``.md`` (and the figures)."""
     from guardrl.experiments.artifacts import method_policy
     from guardrl.experiments.provenance import git_commit, result_header
-    from guardrl.nominal.load import load_run_nominal
+    from guardrl.nominal.load import run_nominal_factory
     from guardrl.tasks import make_task
     from guardrl.tasks.metaworld import OFFICIAL_INSTANCES, restore, snapshot
 
@@ -192,7 +192,7 @@ def run_paired(stage: PairedStage) -> dict[str, Any]:
         raise ConfigError(f"the paired protocols need a task with snapshots, not {task.name}")
     run_dir = Path(stage.run_dir)
     clock = Stopwatch()
-    make_nominal = load_run_nominal(task, run_dir)
+    make_nominal = run_nominal_factory(task, run_dir)
     env = task.make_env()
     limit = OFFICIAL_INSTANCES if stage.protocol == "mt1_official" else task.eval_pool_size
     count = min(stage.instances, limit)

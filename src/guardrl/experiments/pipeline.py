@@ -45,7 +45,7 @@ from guardrl.nominal.bc import (
     save_nominal,
     train_bc,
 )
-from guardrl.nominal.load import load_frozen_nominal, load_run_nominal
+from guardrl.nominal.load import nominal_factory, run_nominal_factory
 from guardrl.seeds import eval_seeds
 from guardrl.tasks import make_task
 from guardrl.training.critic import (
@@ -150,7 +150,7 @@ def evaluate_nominal(task_name: str, checkpoint: Path, episodes: int,
                      train_seconds: float | None = None) -> dict[str, float]:
     """Evaluate a saved nominal on the held-out seeds; optionally write results/."""
     task = make_task(task_name)
-    make_nominal = load_frozen_nominal(task, checkpoint)
+    make_nominal = nominal_factory(task, checkpoint)
     clock = Stopwatch()
     seeds = eval_seeds(episodes)
     summary, per_episode = evaluate_policy(task, make_nominal, seeds, progress=progress)
@@ -242,7 +242,7 @@ def run_train_guard(stage: OnlineStage) -> dict[str, Any]:
     clock = Stopwatch()
     seed_everything(stage.online.seed)
     episodes, meta = load_episodes(run_dir / "dataset")
-    make_nominal = load_run_nominal(task, run_dir)
+    make_nominal = run_nominal_factory(task, run_dir)
     critic, _ = load_critic(run_dir / "critic" / "critic.pt")
     env = task.make_env()
     try:
@@ -276,7 +276,7 @@ def run_evaluate(stage: EvaluateStage) -> dict[str, Any]:
     task = make_task(stage.task)
     run_dir = Path(stage.run_dir)
     clock = Stopwatch()
-    make_nominal = load_run_nominal(task, run_dir)
+    make_nominal = run_nominal_factory(task, run_dir)
     env = task.make_env()
     low, high = box_bounds(env)
     env.close()
@@ -383,7 +383,7 @@ def run_bench_latency(stage: LatencyStage) -> dict[str, Any]:
     trained = load_guard(task.name, online_dir(run_dir, stage.training_seed),
                          run_dir / "critic" / "critic.pt", "guardrail", low, high)
     try:
-        nominal = load_run_nominal(task, run_dir)(env)
+        nominal = run_nominal_factory(task, run_dir)(env)
         with threadpool_limits(limits=1):
             states = latency.record_states(task, env, nominal, trained, eval_seeds(200),
                                            stage.states)
@@ -454,7 +454,7 @@ def run_train_recovery_rl(stage: RecoveryRLStage) -> dict[str, Any]:
     out = run_dir / "recovery_rl" / f"seed{stage.recovery_rl.seed}"
     seed_everything(stage.recovery_rl.seed)
     episodes, meta = load_episodes(run_dir / "dataset")
-    make_nominal = load_run_nominal(task, run_dir)
+    make_nominal = run_nominal_factory(task, run_dir)
     env = task.make_env()
     try:
         nominal = make_nominal(env)

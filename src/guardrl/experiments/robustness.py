@@ -38,7 +38,7 @@ def run_robustness(task_name: str, run_dir: Path, training_seed: int = 0, episod
     from guardrl.experiments.artifacts import load_guard, online_dir
     from guardrl.experiments.provenance import git_commit
     from guardrl.nominal.bc import box_bounds
-    from guardrl.nominal.load import load_run_nominal
+    from guardrl.nominal.load import run_nominal_factory
     from guardrl.seeds import eval_seeds
     from guardrl.tasks import make_task
 
@@ -49,7 +49,7 @@ def run_robustness(task_name: str, run_dir: Path, training_seed: int = 0, episod
     clock = Stopwatch()
     task = make_task(task_name)
     run_dir = Path(run_dir)
-    make_nominal = load_run_nominal(task, run_dir)  # BC or SAC+HER, by checkpoint format
+    make_nominal = run_nominal_factory(task, run_dir)  # BC or SAC+HER, by checkpoint format
     env = task.make_env()
     low, high = box_bounds(env)
     env.close()

@@ -1,8 +1,18 @@
-"""Frozen nominal policies (Sec. 4.4).
+"""Frozen nominal policies (Sec. 4.4): the one nominal interface, behaviour cloning, SAC+HER.
 
-Anything callable as ``policy(obs) -> action`` is a nominal policy: the guardrail treats
-it as a black box and never updates it. :mod:`guardrl.nominal.bc` provides the
-behaviour-cloned actor used on PointMaze.
+Anything the guardrail can ask for an action is a nominal: the guardrail treats it as a
+black box and never updates it. :func:`propose` is the one way every loop asks, and it
+accepts, in this order of preference:
+
+* an object with ``act(obs, geometry)`` (a scripted controller that reads the safety
+  geometry the loop computes anyway);
+* a callable ``policy(obs) -> action`` (:class:`Policy`; the BC and SAC+HER nominals);
+* a Stable-Baselines3 model, or anything with ``predict(obs, deterministic=True)``
+  returning ``(action, state)``.
+
+:func:`sample_action` is the stochastic variant online learning explores with
+(:class:`StochasticPolicy`; a nominal without ``sample`` is used greedily).
+:mod:`guardrl.nominal.load` reads a saved nominal of any kind.
 """
 
 from __future__ import annotations
@@ -26,4 +36,27 @@ class StochasticPolicy(Policy, Protocol):
     def sample(self, obs: Any, rng: np.random.Generator) -> np.ndarray: ...
 
 
-__all__ = ["Policy", "StochasticPolicy"]
+def propose(nominal: Any, obs: Any, geometry: Any = None) -> np.ndarray:
+    """The nominal's proposal a_nom for ``obs`` (see the module docstring for what counts as
+    a nominal); ``geometry`` is passed to ``act`` when the nominal has one and it is given."""
+    act = getattr(nominal, "act", None)
+    if geometry is not None and callable(act):
+        return np.asarray(act(obs, geometry))
+    if callable(nominal):
+        return np.asarray(nominal(obs))
+    predict = getattr(nominal, "predict", None)
+    if callable(predict):
+        return np.asarray(predict(obs, deterministic=True)[0])
+    raise TypeError(f"not a nominal policy: {type(nominal).__name__} has no act(obs, geometry), "
+                    "__call__(obs) or predict(obs)")
+
+
+def sample_action(nominal: Any, obs: Any, rng: np.random.Generator) -> np.ndarray:
+    """A sampled proposal (float32) when the nominal can sample, else its greedy one."""
+    sampler = getattr(nominal, "sample", None)
+    if callable(sampler):
+        return np.asarray(sampler(obs, rng), dtype=np.float32)
+    return np.asarray(propose(nominal, obs), dtype=np.float32)
+
+
+__all__ = ["Policy", "StochasticPolicy", "propose", "sample_action"]

@@ -1,6 +1,6 @@
 """One way to load a frozen nominal, whatever trained it.
 
-:func:`load_frozen_nominal` reads a nominal checkpoint, dispatches on its ``format``
+:func:`nominal_factory` reads a nominal checkpoint, dispatches on its ``format``
 (behaviour cloning, :mod:`guardrl.nominal.bc`; SAC + HER, :mod:`guardrl.nominal.sac_her`)
 and returns a factory ``env -> policy``: the frozen nominal bound to an env, a
 ``guardrl.nominal.Policy`` with ``batch`` and ``sample`` as the online learner needs.
@@ -21,7 +21,7 @@ NOMINAL_CHECKPOINT = Path("nominal") / "actor.pt"
 """Where a run folder keeps its frozen nominal, whatever its format."""
 
 
-def load_frozen_nominal(task: Task, checkpoint: Path) -> Callable[[Any], Any]:
+def nominal_factory(task: Task, checkpoint: Path) -> Callable[[Any], Any]:
     """A factory ``env -> frozen nominal`` from the checkpoint at ``checkpoint``."""
     payload = read_nominal_checkpoint(checkpoint)
     found = payload.get("format")
@@ -36,6 +36,11 @@ def load_frozen_nominal(task: Task, checkpoint: Path) -> Callable[[Any], Any]:
                         f"{bc.CHECKPOINT_FORMAT!r} or {sac_her.CHECKPOINT_FORMAT!r}")
 
 
-def load_run_nominal(task: Task, run_dir: Path) -> Callable[[Any], Any]:
-    """:func:`load_frozen_nominal` of a run folder's ``nominal/actor.pt``."""
-    return load_frozen_nominal(task, Path(run_dir) / NOMINAL_CHECKPOINT)
+def run_nominal_factory(task: Task, run_dir: Path) -> Callable[[Any], Any]:
+    """:func:`nominal_factory` of a run folder's ``nominal/actor.pt``."""
+    return nominal_factory(task, Path(run_dir) / NOMINAL_CHECKPOINT)
+
+
+def load_nominal(task: Task, checkpoint: Path, env: Any) -> Any:
+    """The frozen nominal saved at ``checkpoint``, bound to ``env`` (a :class:`Policy`)."""
+    return nominal_factory(task, checkpoint)(env)

@@ -24,6 +24,7 @@ from guardrl.errors import InvalidInputError, SpecMismatchError
 from guardrl.runtime.bundle import FeatureSpec
 from guardrl.runtime.guard import Guardrail
 from guardrl.runtime.records import Decision, Tier
+from guardrl.runtime.step import guarded_step
 
 if TYPE_CHECKING:
     from guardrl.tasks.base import Geometry, Task
@@ -230,10 +231,8 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
             decision.invalid_reason = self._obs_error
             clearance = approach = math.nan
         else:
-            clearance = geometry.clearance
-            approach = self.task.gate_approach(geometry.approach_speed, geometry.away, nominal)
-            features = self.task.features(geometry)
-            executed, decision = self.guard.decide(features, nominal, clearance, approach)
+            executed, decision, clearance, approach = guarded_step(self.task, self.guard,
+                                                                   geometry, nominal)
         self.last_decision = decision
         executed = np.asarray(executed, dtype=self._dtype)
         try:

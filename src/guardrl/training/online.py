@@ -45,9 +45,11 @@ from guardrl.data.replay import (
 )
 from guardrl.errors import ConfigError
 from guardrl.io import atomic_torch_save, load_checkpoint, rng_from_state, rng_state
+from guardrl.nominal import propose, sample_action
 from guardrl.runtime.config import GuardConfig
 from guardrl.runtime.guard import Guardrail
 from guardrl.runtime.records import Tier
+from guardrl.runtime.step import guarded_step
 from guardrl.seeds import online_episode_seed
 from guardrl.tasks.base import Task
 from guardrl.training.critic import SafetyCritic, q_loss, v_loss
@@ -129,22 +131,6 @@ class OnlineState:
     history: list[dict[str, float]] = field(default_factory=list)
 
 
-class NominalFn:
-    """What the learner needs from a nominal: greedy ``__call__`` and ``sample``."""
-
-    def __init__(self, policy: Any) -> None:
-        self.policy = policy
-
-    def greedy(self, obs: Any) -> np.ndarray:
-        return np.asarray(self.policy(obs), dtype=np.float32)
-
-    def sample(self, obs: Any, rng: np.random.Generator) -> np.ndarray:
-        sampler = getattr(self.policy, "sample", None)
-        if sampler is None:
-            return self.greedy(obs)
-        return np.asarray(sampler(obs, rng), dtype=np.float32)
-
-
 def offline_transitions(episodes: list[EpisodeRecord], nominal_actions: list[np.ndarray],
                         config: OnlineConfig, task: Task) -> dict[str, np.ndarray]:
     """Offline dataset episodes as replay transitions (with a_nom at every state);
@@ -174,7 +160,7 @@ class OnlineLearner:
                  config: OnlineConfig, guard_config: GuardConfig,
                  recovery_config: RecoveryConfig, env: Any) -> None:
         self.task, self.env = task, env
-        self.nominal = NominalFn(nominal)
+        self.nominal = nominal
         self.config, self.guard_config, self.recovery_config = config, guard_config, recovery_config
         self.labels, self.potential_scale = labels, potential_scale
         self.offline = ReplayBuffer(len(offline["features"]))
@@ -285,6 +271,10 @@ class OnlineLearner:
         self.guard.refresh(recovery=self.state.recovery)
 
     # -- interaction ------------------------------------------------------------------
+    def _greedy(self, obs: Any) -> np.ndarray:
+        """a_nom: the nominal's greedy proposal (float32), recorded for the targets."""
+        return np.asarray(propose(self.nominal, obs), dtype=np.float32)
+
     def run_episode(self, on_step: Callable[[], None]) -> dict[str, float]:
         st, task, env = self.state, self.task, self.env
         seed = online_episode_seed(self.config.seed, st.episode)
@@ -297,14 +287,12 @@ class OnlineLearner:
         terminated = False
         for _ in range(task.max_episode_steps):
             features = task.features(geometry)
-            greedy = self.nominal.greedy(obs)
-            proposed = self.nominal.sample(obs, st.rng)
+            greedy = self._greedy(obs)
+            proposed = sample_action(self.nominal, obs, st.rng)
             self._record(rows, features, greedy, geometry)
             if st.step >= self.config.intervention_start:
-                approach = task.gate_approach(geometry.approach_speed, geometry.away, proposed)
-                action, decision = self.guard.decide(features, proposed, geometry.clearance,
-                                                     approach)
-                action, tier = action.copy(), decision.tier
+                step = guarded_step(task, self.guard, geometry, proposed, features)
+                action, tier = step.action.copy(), step.decision.tier
             else:
                 action, tier = proposed, Tier.NOMINAL
             obs, _, terminated, truncated, _ = env.step(action)
@@ -315,7 +303,7 @@ class OnlineLearner:
             on_step()
             if terminated or truncated or st.step >= self.config.total_steps:
                 break
-        self._record(rows, task.features(geometry), self.nominal.greedy(obs), geometry)
+        self._record(rows, task.features(geometry), self._greedy(obs), geometry)
         self._store(rows, np.asarray(actions, dtype=np.float32), bool(terminated))
         st.episode += 1
         hard = np.asarray(rows["clearance"][1:]) <= task.thresholds.collision

@@ -1,0 +1,54 @@
+"""The one guarded step: from a task adapter's geometry and a nominal proposal to the
+executed action (Sec. 4.5.1).
+
+:func:`guarded_step` is the only place that turns a state's geometry
+(:class:`~guardrl.tasks.base.Geometry`) into the guard's inputs: the feature vector φ(s)
+(``task.features``), the clearance d_obs and the approach signal v_app that the directional
+gate (Eq. 4.12) and the emergency test (Eq. 4.13) read for this proposal
+(``task.gate_approach``). :class:`~guardrl.runtime.wrappers.GuardedEnv`, the evaluator's
+:class:`~guardrl.evaluation.rollout.GuardedPolicy`, the online learner and the Recovery RL
+loop all call it, so a guard decides identically wherever it runs.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from guardrl.tasks.base import Geometry, Task
+
+
+class Decider(Protocol):
+    """Anything that decides like :meth:`guardrl.runtime.guard.Guardrail.decide`: the
+    guardrail, its torch reference path, the Recovery RL switch."""
+
+    def decide(self, features: Any, nominal_action: Any, clearance: float,
+               approach_speed: float) -> tuple[np.ndarray, Any]: ...
+
+
+class GuardedStep(NamedTuple):
+    """What one guarded step decided, with the inputs the guard saw."""
+
+    action: np.ndarray
+    """The executed action (float32, in the action box)."""
+    decision: Any
+    """The guard's record (:class:`~guardrl.runtime.records.Decision` for a guardrail)."""
+    clearance: float
+    """d_obs the guard was shown."""
+    approach: float
+    """v_app the gate and the emergency test read for this proposal."""
+
+
+def guarded_step(task: Task, guard: Decider, geometry: Geometry, proposal: np.ndarray,
+                 features: np.ndarray | None = None) -> GuardedStep:
+    """Decide the executed action for ``proposal`` (a_nom) in the state ``geometry``.
+
+    ``features`` is φ(s) when the caller has already computed it (``task.features(geometry)``
+    otherwise).
+    """
+    approach = task.gate_approach(geometry.approach_speed, geometry.away, proposal)
+    phi = task.features(geometry) if features is None else features
+    action, decision = guard.decide(phi, proposal, geometry.clearance, approach)
+    return GuardedStep(action, decision, geometry.clearance, approach)
