@@ -69,6 +69,8 @@ class Task(abc.ABC):
     """The gymnasium id the env is built from."""
     feature_names: tuple[str, ...]
     """Names of the components of φ(s), in order."""
+    action_dim: int
+    """Size A of the env's action (the guard's action box is read from the env itself)."""
     thresholds: SafetyThresholds
     max_episode_steps: int
 

@@ -318,6 +318,8 @@ class MetaWorldPickPlaceWallTask(Task):
                      "approach_speed", "clearance_norm")
     thresholds = SafetyThresholds(collision=0.027, unsafe=0.047, active_range=0.127)
     max_episode_steps = 150
+    action_dim = 4
+    """Mocap displacement xyz and the gripper, [-1, 1]⁴."""
 
     def __init__(self, train_pool_size: int = 500, eval_pool_size: int = PAIRED_INSTANCES) -> None:
         self.train_pool_size, self.eval_pool_size = train_pool_size, eval_pool_size

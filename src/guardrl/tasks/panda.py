@@ -443,6 +443,8 @@ class PandaReachObstacleTask(Task):
     thresholds = SafetyThresholds(collision=COLLISION_DISTANCE, unsafe=UNSAFE_DISTANCE,
                                   active_range=SAFE_DISTANCE)
     max_episode_steps = MAX_EPISODE_STEPS
+    action_dim = 3
+    """End-effector displacement (gripper blocked)."""
     observation_dim = 15
     """Size of the flat observation the nominal and the adapter read."""
     plate_half_extents = PLATE_HALF_EXTENTS

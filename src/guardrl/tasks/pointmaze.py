@@ -194,6 +194,8 @@ class PointMazeTask(Task):
     feature_names = ("away_x", "away_y", "velocity_x", "velocity_y", "approach_speed",
                      "goal_distance", "clearance_norm")
     thresholds = SafetyThresholds(collision=0.12, unsafe=0.12, active_range=0.5)
+    action_dim = 2
+    """Force on the ball, [-1, 1]²."""
     reset_strata = (0.3, 0.4, 0.3)
     """Large-maze reset strategy: near/medium/far start–goal path-length terciles, 3:4:3."""
 
