@@ -1,9 +1,10 @@
 """guardrl: a learned, real-time safety guardrail in front of any frozen robot policy.
 
-The pipeline (see ``DESIGN.md``): a task adapter computes safety geometry and the
-feature vector φ(s); mixed-behaviour data are labelled with hard and soft costs; a
-dual-head safety critic estimates Q_H and Q_S; a frozen nominal policy proposes
-actions that the guardrail keeps, corrects or replaces.
+A task adapter computes safety geometry and the feature vector φ(s); mixed-behaviour data
+are labelled with hard and soft costs; a dual-head safety critic estimates Q_H and Q_S; a
+frozen nominal policy proposes actions that the guardrail keeps, corrects or replaces.
+``docs/architecture.md`` describes the layers; this module is the public facade:
+:func:`load` and the runtime's main types (:class:`GuardedEnv`, :class:`RecoveryLock`, ...).
 """
 
 from __future__ import annotations
@@ -16,17 +17,18 @@ if TYPE_CHECKING:
 
 from guardrl._version import __version__
 
-__all__ = ["Decision", "GuardConfig", "Guardrail", "RecoveryLock", "Tier", "__version__", "load"]
+__all__ = ["Decision", "GuardConfig", "GuardedEnv", "Guardrail", "RecoveryLock", "Tier",
+           "__version__", "load"]
 
-_RUNTIME_NAMES = ("Decision", "GuardConfig", "Guardrail", "RecoveryLock", "Tier")
+_RUNTIME_NAMES = ("Decision", "GuardConfig", "GuardedEnv", "Guardrail", "RecoveryLock", "Tier")
 
 
 def __getattr__(name: str) -> Any:
     """The runtime's main types, imported on first use (``guardrl.RecoveryLock``, ...)."""
     if name in _RUNTIME_NAMES:
-        from guardrl.runtime import guard
+        from guardrl import runtime
 
-        return getattr(guard, name)
+        return getattr(runtime, name)
     raise AttributeError(f"module 'guardrl' has no attribute {name!r}")
 
 

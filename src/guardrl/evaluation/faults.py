@@ -1,4 +1,4 @@
-"""Fault injection and compromised nominals (Issue 8, items 4 and 5).
+"""Fault injection and compromised nominals: the conditions of ``guardrl robustness``.
 
 Two families of stress conditions, both usable with :func:`guardrl.evaluation.rollout.run_episode`
 unchanged (every wrapper implements ``act(obs, geometry)``, ``__call__(obs)`` and

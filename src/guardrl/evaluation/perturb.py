@@ -11,7 +11,7 @@ whether it escapes the danger region once it can (Sec. 5.1.2.2).
 :class:`PerturbedPolicy` wraps any evaluation policy and plugs into
 :func:`guardrl.evaluation.rollout.run_episode` unchanged: it implements ``act(obs, geometry)``,
 ``reset()``, passes the inner policy's ``counters`` through, and reports
-``last_tier = FORCED_TIER`` (5) on forced steps so traces and figures can mark them.
+``last_tier = FORCED_TIER`` (-2, no guard tier) on forced steps so traces and figures can mark them.
 
 Design choices where the thesis is silent:
 
@@ -53,7 +53,7 @@ __all__ = [
     "push_action",
 ]
 
-FORCED_TIER = 5
+FORCED_TIER = -2
 """``last_tier`` of a forced step (one above the guard's highest tier, Recovery = 4)."""
 
 

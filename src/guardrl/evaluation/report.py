@@ -1,4 +1,4 @@
-"""Results on disk: JSON with its rendered markdown table beside it (``DESIGN.md``).
+"""Results on disk: JSON with its rendered markdown table beside it (``docs/architecture.md``).
 
 Reads nothing but the result dicts it is given; it never re-runs an experiment.
 """
@@ -35,8 +35,9 @@ OPTIONAL_COLUMNS = (("survival_10", "10-step survival"),)
 
 
 def methods_table(result: dict[str, Any]) -> str:
-    """Markdown table of ``result["methods"]`` with the metric columns of DESIGN.md; a
-    ``<metric>_std`` beside a metric (over training seeds) is shown as ``mean ± std``."""
+    """Markdown table of ``result["methods"]`` with the metric columns of
+    :mod:`guardrl.evaluation.rollout`; a ``<metric>_std`` beside a metric (over training
+    seeds) is shown as ``mean ± std``."""
     rows_in = result["methods"]
     columns = [*METHOD_COLUMNS, *[(k, t) for k, t in OPTIONAL_COLUMNS
                                   if any(k in m for m in rows_in.values())]]
@@ -126,8 +127,9 @@ def write_results(path: Path, result: dict[str, Any]) -> None:
 # -- figures ---------------------------------------------------------------------------
 
 TIER_STYLE = {2: ("soft correction", "tab:blue", "o"), 4: ("Recovery", "tab:orange", "s"),
-              5: ("forced perturbation", "tab:purple", "D")}
-"""Marker style per tier code (Tier.SOFT = 2, Tier.RECOVERY = 4, perturb.FORCED_TIER = 5)."""
+              -2: ("forced perturbation", "tab:purple", "D")}
+"""Marker style per trace tier code: ``Tier.SOFT`` (2), ``Tier.RECOVERY`` (4) and the
+perturbation test's forced steps (``perturb.FORCED_TIER``, -2; -1 marks an episode's end)."""
 
 
 def select_representative(nominal: list[dict[str, Any]], guardrail: list[dict[str, Any]]) -> int:

@@ -1,4 +1,4 @@
-"""Rollouts and the metrics of ``DESIGN.md`` (one definition, used everywhere).
+"""Rollouts and the metrics (one definition, used everywhere).
 
 Per episode, c_hard is computed at every executed step's resulting state:
 ``collisions`` counts hard frames (J_H, Eq. 3.8), ``collision_rate`` is the fraction of
@@ -133,7 +133,7 @@ def run_episode(task: Task, env: Any, policy: Callable[[Any], np.ndarray], seed:
 
 
 def summarize(episodes: Sequence[EpisodeMetrics]) -> dict[str, float]:
-    """Aggregate episode metrics into the metric names of ``DESIGN.md``."""
+    """Aggregate episode metrics into the metric names of this module's docstring."""
     if not episodes:
         raise ValueError("summarize needs at least one episode")
 

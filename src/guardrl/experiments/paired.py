@@ -8,14 +8,13 @@
   each row from its own ``set_task`` + ``reset`` (no snapshot), as the benchmark runs them:
   an independent second pipeline.
 
-For each row: the DESIGN.md metrics, 95% percentile-bootstrap CIs over instances of task
-success and hard-frame ratio, collision-free instance counts, and for the guard rows the
-paired bootstrap CI of the change against Nominal and the paired contingency table of
-successes. The rescue episode of Figs. 5.6/5.7 (an instance Nominal fails and Guardrail
-solves, with the most nominal hard frames) is replayed deterministically from its snapshot
-with per-step recording: TCP path, wall distance, Q̂_H and Q̂_S of the nominal action under
-the trained online critic, TCP height, and the tier of every step.
-"""
+For each row: the metrics of :mod:`guardrl.evaluation.rollout`, 95% percentile-bootstrap CIs
+over instances of task success and hard-frame ratio, collision-free instance counts, and for
+the guard rows the paired bootstrap CI of the change against Nominal and the paired
+contingency table of successes. The rescue episode of Figs. 5.6/5.7 (an instance Nominal
+fails and Guardrail solves, with the most nominal hard frames) is replayed deterministically
+from its snapshot with per-step recording: TCP path, wall distance, Q̂_H and Q̂_S of the
+nominal action under the trained online critic, TCP height, and the tier of every step. """
 
 from __future__ import annotations
 

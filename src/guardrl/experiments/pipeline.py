@@ -473,6 +473,5 @@ def run_train_recovery_rl(stage: RecoveryRLStage) -> dict[str, Any]:
         env.close()
 
 
-# -- robustness (Issue 8: fault injection, compromised nominals) -------------------------
 
 

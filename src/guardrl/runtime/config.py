@@ -31,13 +31,13 @@ class GuardConfig:
     approach_threshold: float = 0.01
     """Directional gate v_thre (Eq. 4.12): ``v_app <= v_thre`` skips the critic."""
     hard_high: float = 0.40
-    """θ_H^high of trigger C1 (Eq. 4.14): ``Q̂_H >= θ_H^high``; in [0, 1]."""
+    """θ_H^high of trigger C1 (Eq. 4.15): ``Q̂_H >= θ_H^high``; in [0, 1]."""
     hard_low: float = 0.30
-    """θ_H^low of trigger C2 (Eq. 4.15): ``Q̂_H >= θ_H^low`` and ``Q̂_S >= θ_S``; <= hard_high."""
+    """θ_H^low of trigger C2 (Eq. 4.16): ``Q̂_H >= θ_H^low`` and ``Q̂_S >= θ_S``; <= hard_high."""
     soft_threshold: float = 7.0
-    """θ_S of trigger C2 (Eq. 4.15), on the discounted soft cost Q̂_S; >= 0."""
+    """θ_S of trigger C2 (Eq. 4.16), on the discounted soft cost Q̂_S; >= 0."""
     uncertainty_threshold: float = 0.30
-    """θ_u of trigger C3 (Eq. 4.16): twin disagreement ``û_H >= θ_u``; in [0, 1]."""
+    """θ_u of trigger C3 (Eq. 4.17): twin disagreement ``û_H >= θ_u``; in [0, 1]."""
     recovery_threshold: float = 0.50
     """θ_rec of the emergency test (Eq. 4.13) on the reference critic's Q̂_H; in [0, 1]."""
     recovery_enter: float = 0.25

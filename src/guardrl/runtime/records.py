@@ -25,9 +25,8 @@ class Tier(IntEnum):
     SOFT = 2
     SOFT_REJECTED = 3
     RECOVERY = 4
-    INVALID = 6
-    """Fail-safe action for invalid input (:attr:`GuardConfig.on_invalid`). (5 is taken by
-    :data:`guardrl.evaluation.perturb.FORCED_TIER`, the forced steps of the perturbation test.)"""
+    INVALID = 5
+    """Fail-safe action for invalid input (:attr:`GuardConfig.on_invalid`)."""
 
     @property
     def label(self) -> str:
@@ -37,14 +36,14 @@ class Tier(IntEnum):
 
 
 class Triggers(NamedTuple):
-    """Trigger flags at ``a_nom`` (Eqs. 4.14-4.16); all False where the critic did not run."""
+    """Trigger flags at ``a_nom`` (Eqs. 4.14-4.17); all False where the critic did not run."""
 
     c1: bool
-    """C1: ``Q̂_H >= θ_H^high`` (Eq. 4.14)."""
+    """C1: ``Q̂_H >= θ_H^high`` (Eq. 4.15)."""
     c2: bool
-    """C2: ``Q̂_H >= θ_H^low`` and ``Q̂_S >= θ_S`` (Eq. 4.15)."""
+    """C2: ``Q̂_H >= θ_H^low`` and ``Q̂_S >= θ_S`` (Eq. 4.16)."""
     c3: bool
-    """C3: ``û_H >= θ_u`` (Eq. 4.16)."""
+    """C3: ``û_H >= θ_u`` (Eq. 4.17)."""
 
 
 @dataclass(slots=True)

@@ -117,9 +117,9 @@ class ReferenceGuard:
         # 2. The current critic at a_nom (Eqs. 4.6-4.7).
         hard, soft, dis = (float(v[0]) for v in _values(self.critic, phi, a_nom[None]))
         record.hard_risk_before, record.soft_cost_before, record.disagreement = hard, soft, dis
-        triggers = Triggers(hard >= cfg.hard_high,  # C1, Eq. 4.14
-                            hard >= cfg.hard_low and soft >= cfg.soft_threshold,  # C2, 4.15
-                            dis >= cfg.uncertainty_threshold)  # C3, Eq. 4.16
+        triggers = Triggers(hard >= cfg.hard_high,  # C1, Eq. 4.15
+                            hard >= cfg.hard_low and soft >= cfg.soft_threshold,  # C2, Eq. 4.16
+                            dis >= cfg.uncertainty_threshold)  # C3, Eq. 4.17
         record.triggers = triggers
         # 3. Emergency Recovery (Eq. 4.13) on the reference critic.
         if cfg.recovery and self.recovery is not None and clearance < cfg.recovery_enter:
