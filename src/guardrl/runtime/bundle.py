@@ -269,23 +269,6 @@ class Bundle:
 # --------------------------------------------------------------------------------------
 
 
-def _twin_arrays(twin: NumpyTwinCritic) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """The float32 arrays a :class:`NumpyTwinCritic` decides with (2, out, in), (2, out)."""
-    weights = [np.array(w, dtype=np.float32) for w in twin._w]
-    biases = [np.array(b[:, 0, :], dtype=np.float32) for b in twin._b]
-    return weights, biases
-
-
-def _recovery_arrays(rec: NumpyRecovery) -> dict[str, Any]:
-    return {
-        "weights": [np.array(w.T, dtype=np.float32) for w in rec._wt],
-        "biases": [np.array(b, dtype=np.float32) for b in rec._b],
-        "scale": float(rec.scale),
-        "low": np.array(rec.low, dtype=np.float32),
-        "high": np.array(rec.high, dtype=np.float32),
-    }
-
-
 def _sha256(arr: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(arr).tobytes()).hexdigest()
 
@@ -322,7 +305,7 @@ def export_bundle(
     networks: dict[str, Any] = {}
 
     def add_twin(name: str, twin: NumpyTwinCritic) -> None:
-        weights, biases = _twin_arrays(twin)
+        weights, biases = twin.weights()
         for l, (w, b) in enumerate(zip(weights, biases, strict=True)):
             arrays[f"{name}/layer{l}.weight"] = w
             arrays[f"{name}/layer{l}.bias"] = b
@@ -333,7 +316,7 @@ def export_bundle(
     if guard.reference is not guard.critic:
         add_twin("reference", guard.reference)
     if guard.recovery is not None:
-        rec = _recovery_arrays(guard.recovery)
+        rec = guard.recovery.weights()
         for l, (w, b) in enumerate(zip(rec["weights"], rec["biases"], strict=True)):
             arrays[f"recovery/layer{l}.weight"] = w
             arrays[f"recovery/layer{l}.bias"] = b

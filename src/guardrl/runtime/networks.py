@@ -175,6 +175,12 @@ class NumpyTwinCritic:
 
     _source: str = "q"
 
+    def weights(self) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Copies of the float32 arrays this twin decides with: weights (2, out, in) and
+        biases (2, out) per layer (the inverse of the constructor; the bundle stores them)."""
+        return ([np.array(w, dtype=_F32) for w in self._w],
+                [np.array(b[:, 0, :], dtype=_F32) for b in self._b])
+
     def refresh(self, critic: nn.Module, source: str | None = None) -> None:
         """Re-copy weights from ``critic`` into the existing arrays (no reallocation).
 
@@ -544,6 +550,17 @@ class NumpyRecovery:
         weights, biases = _linear_stack(_actor_net(actor), "recovery.net")
         low, high = _actor_box(actor)
         return cls(weights, biases, _actor_scale(actor), low, high, capacity=capacity)
+
+    def weights(self) -> dict[str, Any]:
+        """Copies of what this actor decides with: ``weights`` (out, in) and ``biases`` per
+        layer, the residual ``scale`` and the action box ``low`` / ``high`` (float32)."""
+        return {
+            "weights": [np.array(w.T, dtype=_F32) for w in self._wt],
+            "biases": [np.array(b, dtype=_F32) for b in self._b],
+            "scale": float(self.scale),
+            "low": np.array(self.low, dtype=_F32),
+            "high": np.array(self.high, dtype=_F32),
+        }
 
     def refresh(self, actor: nn.Module) -> None:
         """Re-copy weights, scale and box from ``actor`` into the existing arrays."""
