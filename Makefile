@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test demo lint venv clean bench-alloc bench-latency bench-robustness-recovery-scale2 bench-pointmaze bench-pointmaze-medium bench-pointmaze-large \
+.PHONY: test test-all check-wheel demo lint venv clean bench-alloc bench-latency bench-robustness-recovery-scale2 bench-pointmaze bench-pointmaze-medium bench-pointmaze-large \
 	bench-guard-pointmaze-medium bench-guard-pointmaze-large \
 	bench-baselines-pointmaze-medium bench-baselines-pointmaze-large bench-metaworld bench-panda bench-panda-variants
 
@@ -26,13 +26,21 @@ lint: $(STAMP)
 test: $(STAMP) lint
 	OMP_NUM_THREADS=2 $(BIN)/pytest -q -m "not slow"
 
+# Every test, the slow end-to-end cases included.
+test-all: $(STAMP) lint
+	OMP_NUM_THREADS=2 $(BIN)/pytest -q
+
+# `pip install .` into a fresh venv (not editable), then `guardrl demo` from elsewhere.
+check-wheel:
+	scripts/check_wheel_install.sh
+
 demo: $(STAMP)
 	OMP_NUM_THREADS=2 $(BIN)/guardrl demo
 
 clean:
 	rm -rf $(VENV) runs/demo
 
-# Full-size PointMaze data pipeline (Issue 2 figures): dataset, nominal (100 held-out
+# Full-size PointMaze data pipeline: dataset, nominal (100 held-out
 # episodes -> results/TASK/nominal.json), offline critic (-> results/TASK/critic_quality.json).
 bench-pointmaze: bench-pointmaze-medium bench-pointmaze-large
 
@@ -41,7 +49,7 @@ bench-pointmaze-medium bench-pointmaze-large: bench-pointmaze-%: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/guardrl train-nominal pointmaze-$* --no-progress
 	OMP_NUM_THREADS=1 $(BIN)/guardrl train-critic pointmaze-$* --no-progress
 
-# The guardrail on PointMaze (Issue 3 figures): every stage (skipping those already done),
+# The guardrail on PointMaze (docs/results/pointmaze.md): every stage (skipping those already done),
 # online learning for 3 seeds, evaluation of Nominal / Full / Soft-only / Recovery-only on
 # 100 held-out episodes per seed, figures and the latency benchmark. ONLINE_STEPS defaults
 # to 30,000 per seed here (the thesis uses 100,000; about 10 minutes per seed on 2 cores).
@@ -49,7 +57,7 @@ ONLINE_STEPS ?= 30000
 bench-guard-pointmaze-medium bench-guard-pointmaze-large: bench-guard-pointmaze-%: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/guardrl reproduce pointmaze-$* --online-steps $(ONLINE_STEPS) --no-progress
 
-# PointMaze baselines and generalisation (Issue 4 figures), after bench-guard-*: Recovery RL
+# PointMaze baselines and generalisation, after bench-guard-*: Recovery RL
 # for the same 3 seeds and online budget as the guard, then the baseline rows (Nominal,
 # Guardrail, DWA, Recovery RL at ε 0.5 and 0.8) on the same held-out episodes
 # (results/TASK/baselines.json), the velocity-perturbation test (perturbed.json) and, for
@@ -65,14 +73,14 @@ bench-baselines-pointmaze-medium bench-baselines-pointmaze-large: bench-baseline
 	if [ "$*" = large ]; then OMP_NUM_THREADS=1 $(BIN)/guardrl evaluate pointmaze-large-narrow \
 		--methods nominal guardrail --no-progress; fi
 
-# The real-time budget (Issue 7): per-decision time of the trained Medium guard on one
+# The real-time budget (docs/results/latency.md): per-decision time of the trained Medium guard on one
 # thread, per forced path (gated / no trigger / soft correction / Recovery), against the
 # torch-autograd reference path, with warm start, and batched throughput
 # (-> results/latency.json). Needs runs/pointmaze-medium from bench-guard-pointmaze-medium.
 bench-latency: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/guardrl bench-latency pointmaze-medium --json
 
-# Meta-World pick-place-wall (Issue 6 figures): every stage of `guardrl reproduce` (skipping
+# Meta-World pick-place-wall (docs/results/metaworld-pick-place-wall.md): every stage of `guardrl reproduce` (skipping
 # those done): dataset, BC nominal (results/.../nominal.json), offline critic, threshold
 # calibration (Appendix A), online guardrail (one training seed, as the thesis), Recovery RL,
 # the paired K = 150 protocol (paired.json, Figs. 5.6/5.7) and the official MT1 protocol
@@ -84,7 +92,7 @@ bench-metaworld: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/guardrl reproduce metaworld-pick-place-wall --training-seeds 0 \
 		--online-steps $(MW_ONLINE_STEPS) --recovery-rl-steps $(MW_RECOVERY_RL_STEPS) --no-progress
 
-# Panda reach-obstacle (Issue 5 figures): every stage of `guardrl reproduce` (skipping those
+# Panda reach-obstacle (docs/results/panda-reach-obstacle.md): every stage of `guardrl reproduce` (skipping those
 # done): dataset, SAC+HER nominal for task success (results/.../nominal.json, resumable),
 # offline critic, online guardrail (training seeds 0 and 1; the thesis uses one), Nominal vs Guardrail
 # on 100 held-out episodes (guardrail.json, Figs. 5.4/5.5/D.5) and the latency benchmark.
@@ -95,7 +103,7 @@ bench-panda: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/guardrl reproduce panda-reach-obstacle --training-seeds 0 1 \
 		--nominal-steps $(PANDA_NOMINAL_STEPS) --online-steps $(PANDA_ONLINE_STEPS) --no-progress
 
-# Issue 8 ablation: the Medium guard retrained (seed 0, ONLINE_STEPS) with a Recovery
+# Recovery-scale ablation (docs/robustness.md): the Medium guard retrained (seed 0, ONLINE_STEPS) with a Recovery
 # residual of amplitude 2 but Table B.3's δ_enter 0.25 / exit 0.35 and max lock 20 (the
 # preset uses 0.35 / 0.45 and 8), then the robustness suite (-> results/ablations/recovery_scale2/pointmaze-medium/).
 # Reuses the dataset, nominal and offline critic of runs/pointmaze-medium.
