@@ -53,12 +53,31 @@ def save_guard_artifacts(out: Path, critic: SafetyCritic, recovery: Any,
 
 
 
+TRIGGERS_FILE = "triggers.json"
+"""Calibrated trigger thresholds of a trained guard (``guardrl calibrate-triggers``), in its
+``online/seed<k>/`` folder."""
+
+UNCALIBRATED = "_uncalibrated"
+"""Suffix of a results row that deploys a variant with its trained (thesis) thresholds,
+ignoring :data:`TRIGGERS_FILE`: the ablation row of the trigger calibration."""
+
+
+def split_method(method: str) -> tuple[str, bool]:
+    """``(variant, calibrated)`` of a guard row name such as ``soft_only_uncalibrated``."""
+    if method.endswith(UNCALIBRATED):
+        return method.removesuffix(UNCALIBRATED), False
+    return method, True
+
+
 def load_guard(task_name: str, out: Path, reference_critic: Path, variant: str,
                low: np.ndarray, high: np.ndarray,
-               deploy: dict[str, dict[str, Any]] | None = None) -> Any:
+               deploy: dict[str, dict[str, Any]] | None = None,
+               calibrated: bool = True) -> Any:
     """Rebuild a trained guard (one of :data:`VARIANTS`) from ``online/seed<k>/``.
 
-    ``deploy`` overrides fields of the trained configs at deployment, as
+    With ``calibrated`` (default) and a :data:`TRIGGERS_FILE` beside the guard, its
+    thresholds replace the trained ones (:mod:`guardrl.training.calibration`). ``deploy``
+    overrides fields of the resulting configs at deployment, as
     ``{"guard": {GuardConfig field: value}, "recovery": {RecoveryConfig field: value}}``
     (thresholds, the Recovery residual scale); None deploys the guard as trained."""
     import json
@@ -77,7 +96,10 @@ def load_guard(task_name: str, out: Path, reference_critic: Path, variant: str,
     unknown = set(deploy) - {"guard", "recovery"}
     if unknown:
         raise ConfigError(f"deploy overrides take 'guard' and 'recovery', got {sorted(unknown)}")
-    guard_config = GuardConfig(**{**configs["guard"], **deploy.get("guard", {}),
+    triggers: dict[str, Any] = {}
+    if calibrated and (out / TRIGGERS_FILE).is_file():
+        triggers = json.loads((out / TRIGGERS_FILE).read_text())["guard"]
+    guard_config = GuardConfig(**{**configs["guard"], **triggers, **deploy.get("guard", {}),
                                   **VARIANTS[variant]})
     recovery_config = RecoveryConfig(**{**configs["recovery"], **deploy.get("recovery", {})})
     critic, _ = load_critic(out / "critic.pt")
@@ -117,10 +139,12 @@ def method_policy(task: Any, env: Any, method: str, run_dir: Path, training_seed
         switch = load_recovery_rl(run_dir / "recovery_rl" / f"seed{training_seed}",
                                   low, high, threshold=eps)
         return GuardedPolicy(task, env, nominal, switch)
-    if method not in VARIANTS:
+    variant, calibrated = split_method(method)
+    if variant not in VARIANTS:
         raise ConfigError(f"unknown method {method!r}")
     guard = load_guard(task.name, online_dir(run_dir, training_seed),
-                       run_dir / "critic" / "critic.pt", method, low, high, deploy)
+                       run_dir / "critic" / "critic.pt", variant, low, high, deploy,
+                       calibrated=calibrated)
     return GuardedPolicy(task, env, nominal, guard)
 
 

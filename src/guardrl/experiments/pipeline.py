@@ -21,14 +21,18 @@ from guardrl.data.dataset import OfflineDataset, load_dataset, save_dataset
 from guardrl.errors import ConfigError
 from guardrl.evaluation.critic_quality import critic_quality
 from guardrl.evaluation.rollout import Stopwatch, evaluate_policy
+from guardrl.evaluation.tiers import record_decisions, tier_funnel
 from guardrl.experiments.artifacts import (
+    TRIGGERS_FILE,
     load_guard,
     method_policy,
     online_dir,
     save_guard_artifacts,
+    split_method,
 )
 from guardrl.experiments.provenance import git_commit, result_header
 from guardrl.experiments.stages import (
+    CalibrateTriggersStage,
     CollectStage,
     CriticStage,
     EvaluateStage,
@@ -36,6 +40,7 @@ from guardrl.experiments.stages import (
     NominalStage,
     OnlineStage,
     RecoveryRLStage,
+    TiersStage,
 )
 from guardrl.io import atomic_write_json, seed_everything, write_run_record
 from guardrl.logger import CSVLogger
@@ -46,8 +51,9 @@ from guardrl.nominal.bc import (
     train_bc,
 )
 from guardrl.nominal.load import nominal_factory, run_nominal_factory
-from guardrl.seeds import eval_seeds
+from guardrl.seeds import eval_seeds, selection_seeds
 from guardrl.tasks import make_task
+from guardrl.training.calibration import calibrate_triggers
 from guardrl.training.critic import (
     CriticTrainer,
     SafetyCritic,
@@ -475,3 +481,83 @@ def run_train_recovery_rl(stage: RecoveryRLStage) -> dict[str, Any]:
 
 
 
+
+
+def run_calibrate_triggers(stage: CalibrateTriggersStage) -> dict[str, Any]:
+    """Roll each trained guard out (as trained) on selection-pool episodes and write the
+    calibrated thresholds to ``online/seed<k>/triggers.json``
+    (:func:`guardrl.training.calibration.calibrate_triggers`)."""
+    git_commit()
+    task = make_task(stage.task)
+    run_dir = Path(stage.run_dir)
+    make_nominal = run_nominal_factory(task, run_dir)
+    env = task.make_env()
+    low, high = box_bounds(env)
+    seeds = selection_seeds(stage.episodes)
+    out: dict[str, Any] = {}
+    try:
+        nominal = make_nominal(env)
+        for training_seed in stage.training_seeds:
+            clock = Stopwatch()
+            folder = online_dir(run_dir, training_seed)
+            guard = load_guard(task.name, folder, run_dir / "critic" / "critic.pt", "guardrail",
+                               low, high, calibrated=False)
+            records, episodes = record_decisions(task, env, nominal, guard, seeds,
+                                                 progress=stage.progress)
+            calibration = calibrate_triggers(records, guard.config)
+            entry = {**result_header(clock.seconds), "task": task.name,
+                     "training_seed": training_seed, "seeds": [seeds[0], seeds[-1]],
+                     "episodes": stage.episodes,
+                     "trained": {k: getattr(guard.config, k) for k in calibration["guard"]},
+                     **calibration,
+                     "funnel_as_trained": tier_funnel(records, guard.config.recovery_exit)}
+            atomic_write_json(folder / TRIGGERS_FILE, entry)
+            out[f"seed{training_seed}"] = {"triggers": str(folder / TRIGGERS_FILE),
+                                           "guard": calibration["guard"]}
+    finally:
+        env.close()
+    return out
+
+
+def run_tiers(stage: TiersStage) -> dict[str, Any]:
+    """The tier funnel of each method and training seed on held-out episodes
+    (:func:`guardrl.evaluation.tiers.tier_funnel`), written to ``<task>/tiers.json``."""
+    git_commit()
+    task = make_task(stage.task)
+    run_dir = Path(stage.run_dir)
+    clock = Stopwatch()
+    make_nominal = run_nominal_factory(task, run_dir)
+    env = task.make_env()
+    low, high = box_bounds(env)
+    seeds = eval_seeds(stage.episodes)
+    methods: dict[str, Any] = {}
+    try:
+        nominal = make_nominal(env)
+        for method in stage.methods:
+            variant, calibrated = split_method(method)
+            per_seed = {}
+            for training_seed in stage.training_seeds:
+                guard = load_guard(task.name, online_dir(run_dir, training_seed),
+                                   run_dir / "critic" / "critic.pt", variant, low, high,
+                                   calibrated=calibrated)
+                records, episodes = record_decisions(task, env, nominal, guard, seeds,
+                                                     progress=stage.progress)
+                funnel = tier_funnel(records, guard.config.recovery_exit)
+                funnel["episodes"] = {k: float(np.mean([e[k] for e in episodes]))
+                                      for k in ("task_success", "collisions", "steps",
+                                                "soft_accepted", "recovery_steps")}
+                funnel["thresholds"] = {k: getattr(guard.config, k) for k in
+                                        ("hard_high", "hard_low", "soft_threshold",
+                                         "soft_loss_weight", "action_weight")}
+                per_seed[f"seed{training_seed}"] = funnel
+            methods[method] = per_seed
+    finally:
+        env.close()
+    result = {**result_header(clock.seconds), "task": task.name, "protocol": "tiers",
+              "training_seeds": list(stage.training_seeds), "episodes": stage.episodes,
+              "seeds": [seeds[0], seeds[-1]], "methods": methods}
+    where = (Path(stage.results_dir) / task.name if stage.results_dir is not None
+             else run_dir / "evaluation")
+    atomic_write_json(where / "tiers.json", result)
+    return {"results": str(where / "tiers.json"),
+            "methods": {m: {s: v["tiers"] for s, v in d.items()} for m, d in methods.items()}}

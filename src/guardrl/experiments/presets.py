@@ -21,6 +21,7 @@ from guardrl.errors import UnknownTaskError
 from guardrl.experiments.calibrate import CalibrationStage
 from guardrl.experiments.paired import PairedStage
 from guardrl.experiments.stages import (
+    CalibrateTriggersStage,
     CollectStage,
     CriticStage,
     EvaluateStage,
@@ -29,6 +30,7 @@ from guardrl.experiments.stages import (
     OnlineStage,
     RecoveryRLStage,
     RobustnessStage,
+    TiersStage,
 )
 from guardrl.nominal.bc import BCConfig
 from guardrl.nominal.sac_her import SACHERConfig
@@ -252,3 +254,12 @@ def recovery_rl_stage(task_name: str) -> RecoveryRLStage:
 def robustness_stage(task_name: str) -> RobustnessStage:
     return RobustnessStage(task=task_name, run_dir=RUNS / MODELS_FROM.get(task_name, task_name),
                            results_dir=RESULTS)
+
+
+def calibrate_triggers_stage(task_name: str) -> CalibrateTriggersStage:
+    return CalibrateTriggersStage(task=task_name, run_dir=RUNS / task_name)
+
+
+def tiers_stage(task_name: str) -> TiersStage:
+    return TiersStage(task=task_name, run_dir=RUNS / MODELS_FROM.get(task_name, task_name),
+                      results_dir=RESULTS)

@@ -133,10 +133,12 @@ class EvaluateStage:
 
     def __post_init__(self) -> None:
         unknown = [m for m in self.methods if m not in ("nominal", "dwa", *VARIANTS)
+                   and m.removesuffix("_uncalibrated") not in VARIANTS
                    and not _is_recovery_rl(m)]
         if unknown:
             raise ConfigError(f"unknown methods {sorted(unknown)}; choose from nominal, dwa, "
-                              f"{', '.join(VARIANTS)}, recovery_rl, recovery_rl_eps<x>")
+                              f"{', '.join(VARIANTS)} (each also as <variant>_uncalibrated), "
+                              "recovery_rl, recovery_rl_eps<x>")
         if self.episodes < 1 or not self.training_seeds:
             raise ConfigError("evaluate needs episodes ≥ 1 and at least one training seed")
 
@@ -244,3 +246,51 @@ class RobustnessStage:
     """Show progress bars."""
 
 
+
+
+@dataclass(frozen=True)
+class CalibrateTriggersStage:
+    """``guardrl calibrate-triggers TASK``: the soft-correction thresholds of a trained guard
+    on its online critic's scale, from selection-pool rollouts (never evaluation episodes)."""
+
+    task: str
+    """Task name."""
+    run_dir: Path
+    """Run folder with ``online/seed<training_seed>/``; writes its ``triggers.json``."""
+    training_seeds: tuple[int, ...] = (0, 1, 2)
+    """Trained guards to calibrate."""
+    episodes: int = 40
+    """Selection-pool episodes rolled out with each guard as trained."""
+    progress: bool = True
+    """Show progress bars."""
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1 or not self.training_seeds:
+            raise ConfigError("calibrate-triggers needs episodes >= 1 and a training seed")
+
+
+@dataclass(frozen=True)
+class TiersStage:
+    """``guardrl tiers TASK``: the tier funnel of trained guards on held-out episodes
+    (tier shares, trigger rates, acceptance, what each tier changes, where it first acts)."""
+
+    task: str
+    """Task name."""
+    run_dir: Path
+    """Run folder with nominal/, critic/ and online/seed<k>/ for each training seed."""
+    training_seeds: tuple[int, ...] = (0, 1, 2)
+    """Trained guards to record."""
+    episodes: int = 30
+    """Held-out evaluation episodes per training seed and method."""
+    methods: tuple[str, ...] = ("guardrail", "guardrail_uncalibrated")
+    """Guard rows to record (variants of ``VARIANTS``, optionally ``_uncalibrated``)."""
+    results_dir: Path | None = None
+    """Where ``<task>/tiers.json`` goes (None: the run folder)."""
+    progress: bool = True
+    """Show progress bars."""
+
+    def __post_init__(self) -> None:
+        bad = [m for m in self.methods if m.removesuffix("_uncalibrated") not in VARIANTS]
+        if bad or self.episodes < 1 or not self.training_seeds:
+            raise ConfigError(f"tiers needs guard variants ({', '.join(VARIANTS)}, optionally "
+                              f"_uncalibrated), episodes >= 1 and a training seed; got {bad}")
