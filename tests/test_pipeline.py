@@ -228,6 +228,8 @@ def test_reproduce_skips_done_stages_and_keeps_their_wall_times(
     monkeypatch.setattr(pipeline, "run_train_critic", artifact("critic/critic.pt"))
     monkeypatch.setattr(pipeline, "run_train_guard",
                         artifact("online/seed0/summary.json", '{"steps": 50}'))
+    monkeypatch.setattr(pipeline, "run_calibrate_triggers",
+                        artifact("online/seed0/triggers.json"))
     monkeypatch.setattr(pipeline, "run_evaluate", lambda arg: ran.append("evaluate") or {
         "results": "r.json", "figures": [], "methods": {}})
     monkeypatch.setattr(pipeline, "run_bench_latency", lambda arg: ran.append("latency"))
@@ -235,7 +237,7 @@ def test_reproduce_skips_done_stages_and_keeps_their_wall_times(
                                     training_seeds=(0,), online_steps=50, episodes=2,
                                     results_dir=results, progress=False)
     first = reproduce.run_reproduce(stage)
-    assert len(ran) == 6
+    assert len(ran) == 7 and "online/seed0/triggers.json" in ran  # PointMaze calibrates
     assert set(first["stage_seconds"]) == set(first["recorded_stage_seconds"])
     assert first["recorded_stage_seconds"]["collect"] >= 0.2
 
@@ -244,7 +246,7 @@ def test_reproduce_skips_done_stages_and_keeps_their_wall_times(
     assert ran == ["evaluate", "latency"]
     assert set(second["stage_seconds"]) == {"evaluate", "bench-latency"}
     assert second["recorded_stage_seconds"]["collect"] == first["recorded_stage_seconds"]["collect"]
-    assert {"train-nominal", "train-critic", "train-guard seed 0"} <= set(
+    assert {"train-nominal", "train-critic", "train-guard seed 0", "calibrate-triggers"} <= set(
         second["recorded_stage_seconds"])
     written = json.loads((results / "pointmaze-medium" / "reproduce.json").read_text())
     assert written["recorded_total_seconds"] == second["recorded_total_seconds"] >= 0.2

@@ -68,6 +68,9 @@ class TaskPreset:
     """The Recovery RL baseline (Table C.2)."""
     evaluate_methods: tuple[str, ...] = ("nominal", "guardrail", "soft_only", "recovery_only")
     """Rows of ``guardrl evaluate`` (the layer ablation of Tables 5.3 / 5.7)."""
+    calibrate_triggers: bool = False
+    """Whether ``guardrl reproduce`` calibrates each trained guard's trigger thresholds to its
+    online critic's scale (``guardrl calibrate-triggers``; :mod:`guardrl.training.calibration`)."""
 
 
 POINTMAZE_PRESET = TaskPreset(
@@ -91,6 +94,12 @@ POINTMAZE_PRESET = TaskPreset(
     # residual amplitude 2 (Table B.4 gives none), so Recovery can reverse a full-thrust
     # nominal (docs/presets.md#pointmaze-recovery_scale)
     recovery=RecoveryConfig(scale=2.0),
+    # the online critic never reaches Table B.3's absolute thresholds, so the soft tier
+    # never acted: calibrate them to its scale (docs/preventive-tier.md); the
+    # _uncalibrated rows are the ablation
+    calibrate_triggers=True,
+    evaluate_methods=("nominal", "guardrail", "soft_only", "recovery_only",
+                      "guardrail_uncalibrated", "soft_only_uncalibrated"),
 )
 """PointMaze Medium and Large (Tables A.1, B.1-B.4)."""
 

@@ -11,7 +11,7 @@ from typing import Any
 from guardrl.errors import ConfigError
 from guardrl.evaluation.rollout import Stopwatch
 from guardrl.experiments import pipeline, presets
-from guardrl.experiments.artifacts import online_dir
+from guardrl.experiments.artifacts import TRIGGERS_FILE, online_dir
 from guardrl.experiments.calibrate import run_calibrate
 from guardrl.experiments.paired import OFFICIAL, run_paired, write_agreement
 from guardrl.experiments.pipeline import run_train_recovery_rl
@@ -110,6 +110,11 @@ def run_reproduce(stage: ReproduceStage, say: Any = None) -> dict[str, Any]:
         timed(f"train-guard seed {seed}", pipeline.run_train_guard, dataclasses.replace(
             base, run_dir=run_dir, progress=stage.progress,
             online=dataclasses.replace(base.online, total_steps=stage.online_steps, seed=seed)))
+    if presets.preset(task).calibrate_triggers and any(
+            not (online_dir(run_dir, s) / TRIGGERS_FILE).is_file() for s in stage.training_seeds):
+        timed("calibrate-triggers", pipeline.run_calibrate_triggers, dataclasses.replace(
+            presets.calibrate_triggers_stage(task), run_dir=run_dir,
+            training_seeds=stage.training_seeds, progress=stage.progress))
     if task == presets.METAWORLD:  # calibration, Recovery RL, paired + official protocols
         evaluation = reproduce_protocols(task, run_dir, stage.results_dir,
                                          stage.training_seeds[0], stage.recovery_rl_steps,
