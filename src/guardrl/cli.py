@@ -11,11 +11,14 @@
     guardrl bench-latency TASK            per-decision time of the guard (median, p99)
     guardrl evaluate-paired TASK          Meta-World paired (K=150) / official MT1 protocol
     guardrl calibrate-thresholds TASK     Meta-World ε_coll, ε_unsafe, R from two references
+    guardrl calibrate-triggers TASK       trigger thresholds on the online critic's scale
+    guardrl tiers TASK                    the tier funnel: which tier acts, when, how much
     guardrl robustness TASK               sensor/actuator faults, compromised nominals
     guardrl reproduce TASK                every stage, data to figures, resumable
     guardrl export-demo TASK              copy a trained guard into artifacts/ for the demo
     guardrl export TASK [--onnx DIR]      one-file guard bundle (+ ONNX critic and Recovery)
     guardrl demo                          Nominal vs Guardrail from the committed artifacts
+    guardrl COMMAND --maze-map FILE.json  any command, with FILE.json's maze task registered
 
 Each stage starts from the task's preset (:mod:`guardrl.experiments.presets`); any config field can
 be overridden (``guardrl train-critic TASK --help`` lists them). Logic lives in
@@ -59,6 +62,12 @@ def _stages() -> dict[str, tuple[Callable[[str], Any], Callable[[Any], dict[str,
         "evaluate-paired": (presets.paired_stage, _run_paired,
                             "Meta-World paired snapshot protocol (K = 150) or, with "
                             "--protocol mt1_official, the 50 official MT1 instances."),
+        "calibrate-triggers": (presets.calibrate_triggers_stage, pipeline.run_calibrate_triggers,
+                               "Calibrate a trained guard's soft-correction thresholds to its "
+                               "online critic's scale, on selection-pool episodes."),
+        "tiers": (presets.tiers_stage, pipeline.run_tiers,
+                  "The tier funnel of trained guards on held-out episodes (tier shares, "
+                  "trigger rates, acceptance, where each tier first acts)."),
         "calibrate-thresholds": (presets.calibration_stage, _run_calibrate,
                                  "Meta-World threshold calibration (Appendix A): d_wall of a "
                                  "wall-avoiding expert vs a wall-hugging reference."),
@@ -221,6 +230,30 @@ def _export(task: str, args: list[str]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
+    # --maze-map FILE.json, anywhere and repeatable: register the user's maze task first
+    maze_maps: list[str] = []
+    kept: list[str] = []
+    remaining = iter(args)
+    for arg in remaining:
+        if arg == "--maze-map" or arg.startswith("--maze-map="):
+            value = arg.partition("=")[2] if "=" in arg else next(remaining, "")
+            if not value or value.startswith("-"):
+                print("guardrl: --maze-map expects a maze-map file, e.g. --maze-map "
+                      "examples/custom_maze/ring.json", file=sys.stderr)
+                return 2
+            maze_maps.append(value)
+        else:
+            kept.append(arg)
+    args = kept
+    if maze_maps:
+        from guardrl.tasks.custom_maze import register_maze_map
+
+        try:
+            for path in maze_maps:
+                register_maze_map(path)
+        except GuardrlError as exc:
+            print(f"guardrl: error: {exc}", file=sys.stderr)
+            return 1
     if not args or args[0] in ("-h", "--help", "help"):
         print("usage: guardrl COMMAND [TASK] [--flags]\n\n" + USAGE)
         return 0

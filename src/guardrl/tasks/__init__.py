@@ -8,10 +8,15 @@ from guardrl.errors import UnknownTaskError
 from guardrl.tasks.base import Geometry, SafetyThresholds, Task
 
 _REGISTRY: dict[str, Callable[[], Task]] = {}
+_builtin_loaded = False
 
 
 def register(name: str, factory: Callable[[], Task]) -> None:
-    """Register a task factory under ``name``."""
+    """Register a task factory under ``name`` (a later registration of a name replaces it).
+
+    ``factory()`` must return a fresh :class:`Task`; it is called by :func:`make_task`.
+    """
+    _load_builtin()  # first: a registration before them would keep the built-ins out
     _REGISTRY[name] = factory
 
 
@@ -31,9 +36,12 @@ def make_task(name: str) -> Task:
 
 
 def _load_builtin() -> None:
-    if _REGISTRY:
+    global _builtin_loaded
+    if _builtin_loaded:
         return
     from guardrl.tasks import metaworld, narrow_wall, pointmaze
+
+    _builtin_loaded = True  # before the register calls below, which come back here
 
     register("pointmaze-medium", lambda: pointmaze.PointMazeTask("medium"))
     register("pointmaze-large", lambda: pointmaze.PointMazeTask("large"))
