@@ -156,6 +156,8 @@ ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts"
 
 DEMO_FILES = ("nominal/actor.pt", "critic/critic.pt", "online/seed{seed}/critic.pt",
               "online/seed{seed}/recovery.pt", "online/seed{seed}/guard.json")
+OPTIONAL_DEMO_FILES = ("online/seed{seed}/" + TRIGGERS_FILE,)
+"""Copied when the run has them (a guard's calibrated trigger thresholds)."""
 
 
 
@@ -166,9 +168,12 @@ def export_demo(task: str, run_dir: Path, training_seed: int, out: Path = ARTIFA
 
     src, dst = Path(run_dir), Path(out) / task
     files = {}
-    for pattern in DEMO_FILES:
+    optional = [p.format(seed=training_seed) for p in OPTIONAL_DEMO_FILES]
+    for pattern in (*DEMO_FILES, *OPTIONAL_DEMO_FILES):
         rel = pattern.format(seed=training_seed)
         source = src / rel
+        if rel in optional and not source.is_file():
+            continue
         if not source.is_file():
             raise ArtifactError(f"missing {source}; run `guardrl reproduce {task}` first")
         target = dst / rel.replace(f"seed{training_seed}", "seed0")
@@ -214,6 +219,7 @@ def export_run(task_name: str, run_dir: Path, training_seed: int = 0,
         env.close()
     guard = load_guard(task_name, seed_dir, reference, variant, low, high)
     sources = [seed_dir / "critic.pt", seed_dir / "recovery.pt", seed_dir / "guard.json",
+               seed_dir / TRIGGERS_FILE,
                reference]
     # the commands that trained the parts: the run's command.txt files, or the manifest of
     # an exported demo folder (artifacts/TASK/MANIFEST.json)
