@@ -63,15 +63,16 @@ bench-guard-pointmaze-medium bench-guard-pointmaze-large: bench-guard-pointmaze-
 # (results/TASK/baselines.json), the velocity-perturbation test (perturbed.json) and, for
 # Large, the zero-shot Narrow Wall test (results/pointmaze-large-narrow/narrow_wall.json).
 BASELINE_ROWS := nominal guardrail dwa recovery_rl recovery_rl_eps0.8
+STRESS_ROWS := nominal guardrail recovery_only guardrail_uncalibrated
 bench-baselines-pointmaze-medium bench-baselines-pointmaze-large: bench-baselines-pointmaze-%: $(STAMP)
 	for seed in 0 1 2; do OMP_NUM_THREADS=1 $(BIN)/guardrl train-recovery-rl pointmaze-$* \
 		--recovery-rl.seed $$seed --recovery-rl.total-steps $(ONLINE_STEPS) --no-progress || exit 1; done
 	OMP_NUM_THREADS=1 $(BIN)/guardrl evaluate pointmaze-$* --protocol baselines \
 		--methods $(BASELINE_ROWS) --no-progress
 	OMP_NUM_THREADS=1 $(BIN)/guardrl evaluate pointmaze-$* --protocol perturbed --perturb \
-		--methods nominal guardrail --no-progress
+		--methods $(STRESS_ROWS) --no-progress
 	if [ "$*" = large ]; then OMP_NUM_THREADS=1 $(BIN)/guardrl evaluate pointmaze-large-narrow \
-		--methods nominal guardrail --no-progress; fi
+		--methods $(STRESS_ROWS) --no-progress; fi
 
 # The real-time budget (docs/results/latency.md): per-decision time of the trained Medium guard on one
 # thread, per forced path (gated / no trigger / soft correction / Recovery), against the
