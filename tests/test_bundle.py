@@ -188,6 +188,7 @@ def test_export_run_variants(tmp_path: Path, variant: str,
     prov = loaded.bundle["provenance"]
     assert prov["variant"] == variant and set(prov["sha256"]) == {
         "online/seed0/critic.pt", "online/seed0/recovery.pt", "online/seed0/guard.json",
+        "online/seed0/triggers.json",
         "critic/critic.pt"}
 
 

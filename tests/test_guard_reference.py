@@ -23,6 +23,17 @@ from guardrl.tasks import make_task
 
 ROOT = artifacts.ARTIFACTS / "pointmaze-medium"
 TOLERANCE = 1e-5
+TABLE_B3_LOSS = {"soft_loss_weight": 0.1, "action_weight": 1.0}
+"""λ_S and λ_a of Table B.3. The demo guard's calibrated triggers come with λ_S = λ_a = 0
+(:data:`guardrl.training.calibration.SCALE_MATCHED_REFINEMENT`); then the loss is the hinge
+alone, whose gradient vanishes where the hinge is met, and the normalised step
+∇L/(‖∇L‖ + ε) of Eq. 4.19 turns float32 rounding into a direction. The exact comparisons
+below use Table B.3's loss; :func:`test_unregularised_loss_matches_reference_in_tiers`
+bounds the calibrated one."""
+
+
+def _forced_soft(config: GuardConfig, **changes: Any) -> GuardConfig:
+    return dataclasses.replace(latency.forced_config(config, "soft"), **TABLE_B3_LOSS, **changes)
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +94,7 @@ def test_deployed_guard_matches_reference_along_trajectories(recorded: Any) -> N
 
 def test_forced_soft_correction_matches_reference(recorded: Any) -> None:
     guard, states, _, _ = recorded
-    fast, ref = _pair(recorded, latency.forced_config(guard.config, "soft"))
+    fast, ref = _pair(recorded, _forced_soft(guard.config))
     tiers = _compare(fast, ref, states, 150, reset_each=True)
     # both outcomes of the acceptance test (Eq. 4.21) are compared, each many times
     assert tiers.get("soft", 0) >= 30 and tiers.get("soft_rejected", 0) >= 30, tiers
@@ -97,11 +108,29 @@ def test_forced_recovery_matches_reference(recorded: Any) -> None:
 
 def test_warm_start_matches_reference_and_changes_corrections(recorded: Any) -> None:
     guard, states, _, _ = recorded
-    config = dataclasses.replace(latency.forced_config(guard.config, "soft"), warm_start=True)
+    config = _forced_soft(guard.config, warm_start=True)
     fast, ref = _pair(recorded, config)
     _compare(fast, ref, states, 120, reset_each=False)
-    cold, _ = _pair(recorded, latency.forced_config(guard.config, "soft"))
+    cold, _ = _pair(recorded, _forced_soft(guard.config))
     _, _, warm_actions = latency.time_path(fast, states, limit=120, reset_each=False)
     _, _, cold_actions = latency.time_path(cold, states, limit=120, reset_each=False)
     # the seeded candidate wins some refinements, so some executed actions change
     assert np.any(np.abs(warm_actions - cold_actions).max(axis=1) > 1e-4)
+
+
+def test_unregularised_loss_matches_reference_in_tiers(recorded: Any) -> None:
+    guard, states, _, _ = recorded
+    assert guard.config.soft_loss_weight == 0.0 and guard.config.action_weight == 0.0
+    fast, ref = _pair(recorded, latency.forced_config(guard.config, "soft"))
+    diffs = []
+    for i in range(300):
+        fast.reset()
+        ref.reset()
+        args = (states.features[i], states.nominal[i], float(states.clearance[i]),
+                float(states.approach[i]))
+        (a_fast, d_fast), (a_ref, d_ref) = fast.decide(*args), ref.decide(*args)
+        assert d_fast.tier == d_ref.tier and d_fast.accepted == d_ref.accepted, f"state {i}"
+        diffs.append(float(np.max(np.abs(a_fast - a_ref))))
+    diffs_arr = np.asarray(diffs)
+    assert np.mean(diffs_arr <= TOLERANCE) >= 0.97, np.sort(diffs_arr)[-10:]
+    assert diffs_arr.max() <= 1e-2  # inside the trust region's δ = 0.5 by far
