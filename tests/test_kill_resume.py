@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from guardrl.data.dataset import load_dataset
@@ -58,6 +59,7 @@ def test_killed_collection_resumes_to_the_same_dataset(tmp_path: Path) -> None:
     np.testing.assert_array_equal(a.soft, b.soft)
 
 
+@pytest.mark.slow  # 20+ s; collection and online kill-and-resume stay in `make test`
 def test_killed_critic_training_resumes(tiny_run: Path, tmp_path: Path) -> None:
     args = ["train-critic", "pointmaze-medium", "--critic.steps", "3000",
             "--critic.hidden-dim", "32", "--critic.batch-size", "64", "--no-shuffled-control",
