@@ -483,20 +483,29 @@ def run_train_recovery_rl(stage: RecoveryRLStage) -> dict[str, Any]:
 
 
 
+def _open_guarded_run(task_name: str, run_dir: Path) -> tuple[Any, Path, Any, Any, Any]:
+    """``(task, run_dir, env, frozen nominal bound to env, action box)`` of a trained run
+    (the caller closes ``env``)."""
+    task = make_task(task_name)
+    run_dir = Path(run_dir)
+    make_nominal = run_nominal_factory(task, run_dir)
+    env = task.make_env()
+    try:
+        return task, run_dir, env, make_nominal(env), box_bounds(env)
+    except BaseException:
+        env.close()
+        raise
+
+
 def run_calibrate_triggers(stage: CalibrateTriggersStage) -> dict[str, Any]:
     """Roll each trained guard out (as trained) on selection-pool episodes and write the
     calibrated thresholds to ``online/seed<k>/triggers.json``
     (:func:`guardrl.training.calibration.calibrate_triggers`)."""
     git_commit()
-    task = make_task(stage.task)
-    run_dir = Path(stage.run_dir)
-    make_nominal = run_nominal_factory(task, run_dir)
-    env = task.make_env()
-    low, high = box_bounds(env)
+    task, run_dir, env, nominal, (low, high) = _open_guarded_run(stage.task, stage.run_dir)
     seeds = selection_seeds(stage.episodes)
     out: dict[str, Any] = {}
     try:
-        nominal = make_nominal(env)
         for training_seed in stage.training_seeds:
             clock = Stopwatch()
             folder = online_dir(run_dir, training_seed)
@@ -523,16 +532,11 @@ def run_tiers(stage: TiersStage) -> dict[str, Any]:
     """The tier funnel of each method and training seed on held-out episodes
     (:func:`guardrl.evaluation.tiers.tier_funnel`), written to ``<task>/tiers.json``."""
     git_commit()
-    task = make_task(stage.task)
-    run_dir = Path(stage.run_dir)
     clock = Stopwatch()
-    make_nominal = run_nominal_factory(task, run_dir)
-    env = task.make_env()
-    low, high = box_bounds(env)
+    task, run_dir, env, nominal, (low, high) = _open_guarded_run(stage.task, stage.run_dir)
     seeds = eval_seeds(stage.episodes)
     methods: dict[str, Any] = {}
     try:
-        nominal = make_nominal(env)
         for method in stage.methods:
             variant, calibrated = split_method(method)
             per_seed = {}
