@@ -119,6 +119,7 @@ def test_warm_start_matches_reference_and_changes_corrections(recorded: Any) -> 
     assert np.any(np.abs(warm_actions - cold_actions).max(axis=1) > 1e-4)
 
 
+@pytest.mark.slow  # 12 s of torch-autograd decisions; `make test-all`
 def test_unregularised_loss_matches_reference_in_tiers(recorded: Any) -> None:
     guard, states, _, _ = recorded
     assert guard.config.soft_loss_weight == 0.0 and guard.config.action_weight == 0.0
