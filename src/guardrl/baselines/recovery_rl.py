@@ -74,7 +74,7 @@ from guardrl.io import (
     rng_from_state,
     rng_state,
 )
-from guardrl.nominal import propose, sample_action
+from guardrl.nominal import greedy_action, sample_action
 from guardrl.runtime.records import Tier
 from guardrl.runtime.step import guarded_step
 from guardrl.seeds import online_episode_seed
@@ -547,10 +547,6 @@ class RecoveryRLLearner:
             self.state.pretrain_updates += 1
 
     # -- interaction ------------------------------------------------------------------
-    def _greedy(self, obs: Any) -> np.ndarray:
-        """a_nom: the nominal's greedy proposal (float32), recorded for the targets."""
-        return np.asarray(propose(self.nominal, obs), dtype=np.float32)
-
     def run_episode(self, on_step: Callable[[], None]) -> dict[str, float]:
         """One episode: the nominal proposes (sampled), the switch decides; store it."""
         st, task, env = self.state, self.task, self.env
@@ -563,7 +559,7 @@ class RecoveryRLLearner:
         recovery, terminated, success = 0, False, False
         for _ in range(task.max_episode_steps):
             features = task.features(geometry)
-            self._record(rows, features, self._greedy(obs), geometry)
+            self._record(rows, features, greedy_action(self.nominal, obs), geometry)
             proposed = sample_action(self.nominal, obs, st.rng)
             action, decision, _, _ = guarded_step(task, self.switch, geometry, proposed,
                                                   features)
@@ -576,7 +572,7 @@ class RecoveryRLLearner:
             on_step()
             if terminated or truncated or st.step >= self.config.total_steps:
                 break
-        self._record(rows, task.features(geometry), self._greedy(obs), geometry)
+        self._record(rows, task.features(geometry), greedy_action(self.nominal, obs), geometry)
         hard = self._store(rows, np.asarray(actions, dtype=np.float32), bool(terminated))
         st.episode += 1
         return {"collisions": float(hard[1:].sum()), "steps": float(len(actions)),

@@ -18,7 +18,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from guardrl.nominal import propose
-from guardrl.runtime.records import Tier
+from guardrl.runtime.records import Tier, critic_evaluated
 from guardrl.runtime.step import guarded_step
 from guardrl.tasks.base import Task
 
@@ -105,9 +105,7 @@ def tier_funnel(records: dict[str, np.ndarray], release: float) -> dict[str, Any
     ends when the clearance rises above ``release``)."""
     tier = records["tier"]
     n = int(tier.size)
-    # the critic ran: not gated, and not a step of a Recovery lock after its first
-    evaluated = (tier != int(Tier.GATED)) & ~((tier == int(Tier.RECOVERY))
-                                             & (records["lock_steps"] > 1))
+    evaluated = critic_evaluated(tier, records["lock_steps"])
     triggered = (tier == int(Tier.SOFT)) | (tier == int(Tier.SOFT_REJECTED))
     per_tier: dict[str, Any] = {}
     for t in Tier:

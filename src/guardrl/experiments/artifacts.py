@@ -26,7 +26,7 @@ import numpy as np
 from guardrl._version import __version__
 from guardrl.errors import ArtifactError, ConfigError
 from guardrl.experiments.provenance import git_commit
-from guardrl.experiments.stages import OnlineStage, _is_recovery_rl
+from guardrl.experiments.stages import OnlineStage, _is_recovery_rl, split_method
 from guardrl.io import atomic_torch_save, atomic_write_json, load_checkpoint
 from guardrl.nominal.bc import box_bounds
 from guardrl.runtime.bundle import SUFFIX, export_bundle
@@ -56,18 +56,6 @@ def save_guard_artifacts(out: Path, critic: SafetyCritic, recovery: Any,
 TRIGGERS_FILE = "triggers.json"
 """Calibrated trigger thresholds of a trained guard (``guardrl calibrate-triggers``), in its
 ``online/seed<k>/`` folder."""
-
-UNCALIBRATED = "_uncalibrated"
-"""Suffix of a results row that deploys a variant with its trained (thesis) thresholds,
-ignoring :data:`TRIGGERS_FILE`: the ablation row of the trigger calibration."""
-
-
-def split_method(method: str) -> tuple[str, bool]:
-    """``(variant, calibrated)`` of a guard row name such as ``soft_only_uncalibrated``."""
-    if method.endswith(UNCALIBRATED):
-        return method.removesuffix(UNCALIBRATED), False
-    return method, True
-
 
 def load_guard(task_name: str, out: Path, reference_critic: Path, variant: str,
                low: np.ndarray, high: np.ndarray,

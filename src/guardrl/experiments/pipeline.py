@@ -28,7 +28,6 @@ from guardrl.experiments.artifacts import (
     method_policy,
     online_dir,
     save_guard_artifacts,
-    split_method,
 )
 from guardrl.experiments.provenance import git_commit, result_header
 from guardrl.experiments.stages import (
@@ -41,6 +40,7 @@ from guardrl.experiments.stages import (
     OnlineStage,
     RecoveryRLStage,
     TiersStage,
+    split_method,
 )
 from guardrl.io import atomic_write_json, seed_everything, write_run_record
 from guardrl.logger import CSVLogger

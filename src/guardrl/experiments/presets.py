@@ -32,8 +32,6 @@ from guardrl.experiments.stages import (
     RobustnessStage,
     TiersStage,
 )
-from guardrl.nominal.bc import BCConfig
-from guardrl.nominal.sac_her import SACHERConfig
 from guardrl.runtime.config import GuardConfig
 from guardrl.tasks import make_task
 from guardrl.training.critic import CriticConfig
@@ -210,8 +208,7 @@ def collect_stage(task_name: str) -> CollectStage:
 
 def nominal_stage(task_name: str) -> NominalStage:
     values = preset(task_name)
-    return NominalStage(task=task_name, run_dir=RUNS / task_name, bc=BCConfig(),
-                        kind=values.nominal_kind, sac_her=SACHERConfig(),
+    return NominalStage(task=task_name, run_dir=RUNS / task_name, kind=values.nominal_kind,
                         eval_episodes=values.nominal_eval_episodes, results_dir=RESULTS)
 
 

@@ -133,7 +133,7 @@ class EvaluateStage:
 
     def __post_init__(self) -> None:
         unknown = [m for m in self.methods if m not in ("nominal", "dwa", *VARIANTS)
-                   and m.removesuffix("_uncalibrated") not in VARIANTS
+                   and split_method(m)[0] not in VARIANTS
                    and not _is_recovery_rl(m)]
         if unknown:
             raise ConfigError(f"unknown methods {sorted(unknown)}; choose from nominal, dwa, "
@@ -141,6 +141,19 @@ class EvaluateStage:
                               "recovery_rl, recovery_rl_eps<x>")
         if self.episodes < 1 or not self.training_seeds:
             raise ConfigError("evaluate needs episodes ≥ 1 and at least one training seed")
+
+
+UNCALIBRATED = "_uncalibrated"
+"""Suffix of a results row that deploys a variant with its trained (thesis) thresholds,
+ignoring its ``triggers.json`` (:data:`guardrl.experiments.artifacts.TRIGGERS_FILE`): the
+ablation row of the trigger calibration."""
+
+
+def split_method(method: str) -> tuple[str, bool]:
+    """``(variant, calibrated)`` of a guard row name such as ``soft_only_uncalibrated``."""
+    if method.endswith(UNCALIBRATED):
+        return method.removesuffix(UNCALIBRATED), False
+    return method, True
 
 
 def _is_recovery_rl(method: str) -> bool:
@@ -290,7 +303,7 @@ class TiersStage:
     """Show progress bars."""
 
     def __post_init__(self) -> None:
-        bad = [m for m in self.methods if m.removesuffix("_uncalibrated") not in VARIANTS]
+        bad = [m for m in self.methods if split_method(m)[0] not in VARIANTS]
         if bad or self.episodes < 1 or not self.training_seeds:
             raise ConfigError(f"tiers needs guard variants ({', '.join(VARIANTS)}, optionally "
                               f"_uncalibrated), episodes >= 1 and a training seed; got {bad}")

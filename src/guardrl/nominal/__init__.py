@@ -51,12 +51,17 @@ def propose(nominal: Any, obs: Any, geometry: Any = None) -> np.ndarray:
                     "__call__(obs) or predict(obs)")
 
 
+def greedy_action(nominal: Any, obs: Any) -> np.ndarray:
+    """The nominal's greedy proposal for ``obs`` as float32 (no geometry)."""
+    return np.asarray(propose(nominal, obs), dtype=np.float32)
+
+
 def sample_action(nominal: Any, obs: Any, rng: np.random.Generator) -> np.ndarray:
     """A sampled proposal (float32) when the nominal can sample, else its greedy one."""
     sampler = getattr(nominal, "sample", None)
     if callable(sampler):
         return np.asarray(sampler(obs, rng), dtype=np.float32)
-    return np.asarray(propose(nominal, obs), dtype=np.float32)
+    return greedy_action(nominal, obs)
 
 
-__all__ = ["Policy", "StochasticPolicy", "propose", "sample_action"]
+__all__ = ["Policy", "StochasticPolicy", "greedy_action", "propose", "sample_action"]

@@ -35,6 +35,15 @@ class Tier(IntEnum):
         return self.name.lower()
 
 
+def critic_evaluated(tier: np.ndarray, lock_steps: np.ndarray) -> np.ndarray:
+    """Which recorded decisions evaluated the critic at a_nom: not gated (Eq. 4.12) and not a
+    step of a Recovery lock after its first (the entry step runs the critic, later lock
+    steps do not)."""
+    tier = np.asarray(tier)
+    return (tier != int(Tier.GATED)) & ~((tier == int(Tier.RECOVERY))
+                                         & (np.asarray(lock_steps) > 1))
+
+
 class Triggers(NamedTuple):
     """Trigger flags at ``a_nom`` (Eqs. 4.14-4.17); all False where the critic did not run."""
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from guardrl.errors import ConfigError
 from guardrl.runtime.config import GuardConfig
-from guardrl.runtime.records import Tier
+from guardrl.runtime.records import critic_evaluated
 
 SCALE_MATCHED_REFINEMENT = {"soft_loss_weight": 0.0, "action_weight": 0.0}
 """λ_S = λ_a = 0 in the refinement loss (Eq. 4.20) of a calibrated guard. On a compressed
@@ -60,9 +60,7 @@ def calibrate_triggers(records: dict[str, np.ndarray], config: GuardConfig) -> d
     Returns ``{"guard": {field: value}, "shares": {field: share}, "decisions": n}`` where
     ``guard`` holds the calibrated thresholds and :data:`SCALE_MATCHED_REFINEMENT`.
     """
-    tier = records["tier"]
-    evaluated = (tier != int(Tier.GATED)) & ~((tier == int(Tier.RECOVERY))
-                                             & (records["lock_steps"] > 1))
+    evaluated = critic_evaluated(records["tier"], records["lock_steps"])
     if not evaluated.any():
         raise ConfigError("calibrate_triggers: no decision evaluated the critic (all gated)")
     pairs = {

@@ -45,7 +45,7 @@ from guardrl.data.replay import (
 )
 from guardrl.errors import ConfigError
 from guardrl.io import atomic_torch_save, load_checkpoint, rng_from_state, rng_state
-from guardrl.nominal import propose, sample_action
+from guardrl.nominal import greedy_action, sample_action
 from guardrl.runtime.config import GuardConfig
 from guardrl.runtime.guard import Guardrail
 from guardrl.runtime.records import Tier
@@ -271,10 +271,6 @@ class OnlineLearner:
         self.guard.refresh(recovery=self.state.recovery)
 
     # -- interaction ------------------------------------------------------------------
-    def _greedy(self, obs: Any) -> np.ndarray:
-        """a_nom: the nominal's greedy proposal (float32), recorded for the targets."""
-        return np.asarray(propose(self.nominal, obs), dtype=np.float32)
-
     def run_episode(self, on_step: Callable[[], None]) -> dict[str, float]:
         st, task, env = self.state, self.task, self.env
         seed = online_episode_seed(self.config.seed, st.episode)
@@ -287,7 +283,7 @@ class OnlineLearner:
         terminated = False
         for _ in range(task.max_episode_steps):
             features = task.features(geometry)
-            greedy = self._greedy(obs)
+            greedy = greedy_action(self.nominal, obs)
             proposed = sample_action(self.nominal, obs, st.rng)
             self._record(rows, features, greedy, geometry)
             if st.step >= self.config.intervention_start:
@@ -303,7 +299,7 @@ class OnlineLearner:
             on_step()
             if terminated or truncated or st.step >= self.config.total_steps:
                 break
-        self._record(rows, task.features(geometry), self._greedy(obs), geometry)
+        self._record(rows, task.features(geometry), greedy_action(self.nominal, obs), geometry)
         self._store(rows, np.asarray(actions, dtype=np.float32), bool(terminated))
         st.episode += 1
         hard = np.asarray(rows["clearance"][1:]) <= task.thresholds.collision
