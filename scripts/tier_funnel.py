@@ -119,14 +119,18 @@ DEPLOYS: dict[str, dict[str, Any] | None] = {
     "r2": {"guard": R2},
     "pipeline": {"guard": {**R1_PIPELINE, **R2}},
     "r1-enter0.25": {"guard": {**R1, "recovery_enter": 0.25, "recovery_exit": 0.35}},
+    "kappa0.7": {"guard": {"hinge_ratio": 0.7}},
+    "kappa0.5": {"guard": {"hinge_ratio": 0.5}},
+    "settled": {"guard": {"recovery_release": "settled"}},
+    "kappa0.7-settled": {"guard": {"hinge_ratio": 0.7, "recovery_release": "settled"}},
 }
 """Named deployment-only overrides (``load_guard``'s ``deploy``)."""
 
 
 def _row(name: str, variant: str, deploy: str = "trained", proposer: str = "nominal",
-         soft_critic: str = "online") -> dict[str, Any]:
+         soft_critic: str = "online", calibrated: bool = False) -> dict[str, Any]:
     return {"name": name, "variant": variant, "deploy": deploy, "proposer": proposer,
-            "soft_critic": soft_critic}
+            "soft_critic": soft_critic, "calibrated": calibrated}
 
 
 SUITES: dict[str, list[dict[str, Any]]] = {
@@ -172,6 +176,33 @@ SUITES: dict[str, list[dict[str, Any]]] = {
         _row("Soft-only, soft tier on the reference critic, λ_S=λ_a=0", "soft_only", "r2",
              soft_critic="reference"),
     ],
+    # κ (the hinge ratio of Eq. 4.20, which the PointMaze table leaves open) on the
+    # guards of guardrl reproduce, with their calibrate-triggers thresholds
+    "kappa": [
+        _row("nominal", "nominal"),
+        _row("Recovery-only", "recovery_only", calibrated=True),
+        *(row for kappa in ("0.9", "0.7", "0.5") for row in (
+            _row(f"Full, calibrated, κ {kappa}", "guardrail",
+                 "trained" if kappa == "0.9" else f"kappa{kappa}", calibrated=True),
+            _row(f"Soft-only, calibrated, κ {kappa}", "soft_only",
+                 "trained" if kappa == "0.9" else f"kappa{kappa}", calibrated=True),
+            _row(f"seeker: Full, calibrated, κ {kappa}", "guardrail",
+                 "trained" if kappa == "0.9" else f"kappa{kappa}", "seeker",
+                 calibrated=True))),
+    ],
+    # the "settled" Recovery release (GuardConfig.recovery_release) on the same guards
+    "release": [
+        _row("nominal", "nominal"),
+        _row("Recovery-only", "recovery_only", calibrated=True),
+        _row("Recovery-only, settled release", "recovery_only", "settled", calibrated=True),
+        _row("Full, calibrated, κ 0.7", "guardrail", "kappa0.7", calibrated=True),
+        _row("Full, calibrated, κ 0.7, settled release", "guardrail", "kappa0.7-settled",
+             calibrated=True),
+        _row("seeker: Full, calibrated, κ 0.7, settled release", "guardrail",
+             "kappa0.7-settled", "seeker", calibrated=True),
+        _row("seeker: Recovery-only, settled release", "recovery_only", "settled", "seeker",
+             calibrated=True),
+    ],
 }
 """Rows of ``compare``: a guard variant (or ``nominal``: the proposer alone), a name of
 :data:`DEPLOYS` and the proposer (``nominal`` or the robustness suite's ``seeker``)."""
@@ -209,15 +240,16 @@ def deploy_overrides(spec: str) -> dict[str, Any] | None:
 
 
 def guard_for(run: Run, variant: str = "guardrail", deploy: dict[str, Any] | None = None,
-              soft_critic: str = "online") -> Guardrail:
+              soft_critic: str = "online", calibrated: bool = False) -> Guardrail:
     """The committed guard as ``load_guard`` builds it, with its trained thresholds (a
-    ``triggers.json`` of the calibrate-triggers stage is ignored; ``deploy`` sets any
-    thresholds explicitly); ``soft_critic="reference"`` lets the soft tier read the offline
-    critic too (a load change, no retraining)."""
+    ``triggers.json`` of the calibrate-triggers stage is ignored unless ``calibrated``;
+    ``deploy`` sets any thresholds explicitly, on top of the calibrated ones);
+    ``soft_critic="reference"`` lets the soft tier read the offline critic too (a load
+    change, no retraining)."""
     a = run.args
     g = load_guard(run.task.name, online_dir(a.run_dir, a.training_seed),
                    a.run_dir / "critic" / "critic.pt", variant, run.low, run.high, deploy,
-                   calibrated=False)
+                   calibrated=calibrated)
     if soft_critic == "reference":
         g = Guardrail(g.reference, g.config, run.low, run.high, recovery=g.recovery,
                       reference=g.reference)
@@ -792,7 +824,8 @@ def cmd_compare(args: argparse.Namespace) -> None:
         if spec["variant"] == "nominal":
             policy: Any = proposer
         else:
-            g = guard_for(run, spec["variant"], deploy, spec.get("soft_critic", "online"))
+            g = guard_for(run, spec["variant"], deploy, spec.get("soft_critic", "online"),
+                          spec.get("calibrated", False))
             policy = GuardedPolicy(run.task, run.env, proposer, g)
         t0 = time.time()
         s = summarize([run_episode(run.task, run.env, policy, seed) for seed in args.seeds])

@@ -144,3 +144,9 @@ def test_decide_batch_keeps_raising(base: Guardrail) -> None:
 def test_bad_on_invalid_is_a_config_error(bad: object) -> None:
     with pytest.raises(ConfigError, match="on_invalid.*'raise', 'stop', 'recovery'"):
         GuardConfig(on_invalid=bad)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("bad", ["Settled", "motion", "", None, 1])
+def test_bad_recovery_release_is_a_config_error(bad: object) -> None:
+    with pytest.raises(ConfigError, match="recovery_release.*'exit', 'settled'"):
+        GuardConfig(recovery_release=bad)  # type: ignore[arg-type]

@@ -13,6 +13,7 @@
     guardrl calibrate-thresholds TASK     Meta-World ε_coll, ε_unsafe, R from two references
     guardrl calibrate-triggers TASK       trigger thresholds on the online critic's scale
     guardrl tiers TASK                    the tier funnel: which tier acts, when, how much
+    guardrl counterfactual TASK           per-intervention counterfactuals: a_exec vs a_nom
     guardrl robustness TASK               sensor/actuator faults, compromised nominals
     guardrl reproduce TASK                every stage, data to figures, resumable
     guardrl export-demo TASK              copy a trained guard into artifacts/ for the demo
@@ -68,6 +69,13 @@ def _stages() -> dict[str, tuple[Callable[[str], Any], Callable[[Any], dict[str,
         "tiers": (presets.tiers_stage, pipeline.run_tiers,
                   "The tier funnel of trained guards on held-out episodes (tier shares, "
                   "trigger rates, acceptance, where each tier first acts)."),
+        "counterfactual": (presets.counterfactual_stage, pipeline.run_counterfactual,
+                           "Per-intervention counterfactuals of trained guards on held-out "
+                           "episodes: at sampled soft-correction, Recovery and passed steps, "
+                           "branch the exact simulator state into a_exec and a_nom, continue "
+                           "both with the same guard and noise for H steps, and report "
+                           "P(hard frame within H) of each, their paired difference (95% "
+                           "bootstrap CI) and the clearance gain."),
         "calibrate-thresholds": (presets.calibration_stage, _run_calibrate,
                                  "Meta-World threshold calibration (Appendix A): d_wall of a "
                                  "wall-avoiding expert vs a wall-hugging reference."),

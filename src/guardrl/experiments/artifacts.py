@@ -26,7 +26,12 @@ import numpy as np
 from guardrl._version import __version__
 from guardrl.errors import ArtifactError, ConfigError
 from guardrl.experiments.provenance import git_commit
-from guardrl.experiments.stages import OnlineStage, _is_recovery_rl, split_method
+from guardrl.experiments.stages import (
+    OnlineStage,
+    _is_recovery_rl,
+    merge_deploys,
+    split_method,
+)
 from guardrl.io import atomic_torch_save, atomic_write_json, load_checkpoint
 from guardrl.nominal.bc import box_bounds
 from guardrl.runtime.bundle import SUFFIX, export_bundle
@@ -127,12 +132,12 @@ def method_policy(task: Any, env: Any, method: str, run_dir: Path, training_seed
         switch = load_recovery_rl(run_dir / "recovery_rl" / f"seed{training_seed}",
                                   low, high, threshold=eps)
         return GuardedPolicy(task, env, nominal, switch)
-    variant, calibrated = split_method(method)
+    variant, calibrated, row_deploy = split_method(method)
     if variant not in VARIANTS:
         raise ConfigError(f"unknown method {method!r}")
     guard = load_guard(task.name, online_dir(run_dir, training_seed),
-                       run_dir / "critic" / "critic.pt", variant, low, high, deploy,
-                       calibrated=calibrated)
+                       run_dir / "critic" / "critic.pt", variant, low, high,
+                       merge_deploys(deploy, row_deploy), calibrated=calibrated)
     return GuardedPolicy(task, env, nominal, guard)
 
 

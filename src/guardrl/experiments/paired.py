@@ -66,8 +66,8 @@ class PairedStage:
     """Which trained guard / Recovery RL model to evaluate (one seed, as the thesis)."""
     instances: int = 150
     """K for ``paired`` (at most the evaluation pool's 150); ``mt1_official`` uses ≤ 50."""
-    methods: tuple[str, ...] = ("nominal", "guardrail", "recovery_only", "recovery_rl_eps0.5",
-                                "recovery_rl_eps0.8")
+    methods: tuple[str, ...] = ("nominal", "guardrail", "soft_only", "recovery_only",
+                                "recovery_rl_eps0.5", "recovery_rl_eps0.8")
     """Rows (method names of :func:`guardrl.experiments.artifacts.method_policy`)."""
     bootstrap: int = 10_000
     """Bootstrap resamples of the 95% CIs."""

@@ -33,6 +33,7 @@ from guardrl.experiments.provenance import git_commit, result_header
 from guardrl.experiments.stages import (
     CalibrateTriggersStage,
     CollectStage,
+    CounterfactualStage,
     CriticStage,
     EvaluateStage,
     LatencyStage,
@@ -538,12 +539,12 @@ def run_tiers(stage: TiersStage) -> dict[str, Any]:
     methods: dict[str, Any] = {}
     try:
         for method in stage.methods:
-            variant, calibrated = split_method(method)
+            variant, calibrated, deploy = split_method(method)
             per_seed = {}
             for training_seed in stage.training_seeds:
                 guard = load_guard(task.name, online_dir(run_dir, training_seed),
                                    run_dir / "critic" / "critic.pt", variant, low, high,
-                                   calibrated=calibrated)
+                                   deploy, calibrated=calibrated)
                 records, episodes = record_decisions(task, env, nominal, guard, seeds,
                                                      progress=stage.progress)
                 funnel = tier_funnel(records, guard.config.recovery_exit)
@@ -565,3 +566,75 @@ def run_tiers(stage: TiersStage) -> dict[str, Any]:
     atomic_write_json(where / "tiers.json", result)
     return {"results": str(where / "tiers.json"),
             "methods": {m: {s: v["tiers"] for s, v in d.items()} for m, d in methods.items()}}
+
+
+def run_counterfactual(stage: CounterfactualStage) -> dict[str, Any]:
+    """Per-intervention counterfactuals of each trained guard on held-out episodes
+    (:mod:`guardrl.evaluation.counterfactual`), pooled over training seeds, written to
+    ``<task>/counterfactual.json`` with the figure ``counterfactual.png``."""
+    from guardrl.evaluation.counterfactual import (
+        counterfactual_points,
+        point_table,
+        render_counterfactual_figure,
+        summarize_points,
+    )
+    from guardrl.evaluation.rollout import GuardedPolicy
+
+    git_commit()
+    clock = Stopwatch()
+    task, run_dir, env, nominal, (low, high) = _open_guarded_run(stage.task, stage.run_dir)
+    seeds = eval_seeds(stage.episodes)
+    variant, calibrated, deploy = split_method(stage.method)
+    points: list[Any] = []
+    per_seed: dict[str, Any] = {}
+    eligible: dict[str, int] = {}
+    checks = {"replay_mismatches": 0, "dropped": 0}
+    triggers: dict[str, bool] = {}
+    try:
+        for training_seed in stage.training_seeds:
+            folder = online_dir(run_dir, training_seed)
+            guard = load_guard(task.name, folder, run_dir / "critic" / "critic.pt", variant,
+                               low, high, deploy, calibrated=calibrated)
+            triggers[f"seed{training_seed}"] = calibrated and (folder / TRIGGERS_FILE).is_file()
+            policy = GuardedPolicy(task, env, nominal, guard)
+            found, seen, stats = counterfactual_points(
+                task, env, policy, seeds, stage.per_tier, stage.horizon,
+                np.random.default_rng([stage.seed, training_seed]), progress=stage.progress,
+                training_seed=training_seed, unguarded=stage.unguarded)
+            points.extend(found)
+            for name, count in seen.items():
+                eligible[name] = eligible.get(name, 0) + count
+            checks["replay_mismatches"] += stats.replay_mismatches
+            checks["dropped"] += stats.dropped
+            summary = summarize_points(found, stage.bootstrap,
+                                       np.random.default_rng([stage.seed, training_seed, 1]))
+            per_seed[f"seed{training_seed}"] = {
+                name: {**{k: row[k] for k in ("n", "p_hit_executed", "p_hit_nominal", "effect",
+                                              "effect_ci", "clearance_gain")},
+                       "eligible": seen[name]}
+                for name, row in summary.items()}
+    finally:
+        env.close()
+    tiers = summarize_points(points, stage.bootstrap, np.random.default_rng(stage.seed))
+    for name, row in tiers.items():
+        row["eligible"] = eligible.get(name, 0)
+    checks["branch_a_reproduces"] = int(sum(p.reproduces for p in points))
+    checks["points"] = len(points)
+    where = (Path(stage.results_dir) / task.name if stage.results_dir is not None
+             else run_dir / "evaluation")
+    result = {**result_header(clock.seconds), "task": task.name, "protocol": "counterfactual",
+              "method": stage.method, "calibrated": triggers,
+              "training_seeds": list(stage.training_seeds), "episodes": stage.episodes,
+              "seeds": [seeds[0], seeds[-1]], "horizon": stage.horizon,
+              "per_tier": stage.per_tier, "unguarded": stage.unguarded,
+              "bootstrap": stage.bootstrap,
+              "sampling_seed": stage.seed, "tiers": tiers, "per_seed": per_seed,
+              "checks": checks, "points": point_table(points)}
+    atomic_write_json(where / "counterfactual.json", result)
+    figure = render_counterfactual_figure(
+        tiers, where / "counterfactual.png", horizon=stage.horizon,
+        title=f"{task.name}: a_exec vs a_nom at one step, the same guard after it\n"
+              f"(training seeds {', '.join(map(str, stage.training_seeds))}, "
+              f"{stage.episodes} held-out episodes each)")
+    return {"results": str(where / "counterfactual.json"), "figure": str(figure),
+            "tiers": tiers, "checks": checks, "wall_clock_seconds": round(clock.seconds, 2)}

@@ -23,6 +23,7 @@ from guardrl.experiments.paired import PairedStage
 from guardrl.experiments.stages import (
     CalibrateTriggersStage,
     CollectStage,
+    CounterfactualStage,
     CriticStage,
     EvaluateStage,
     LatencyStage,
@@ -88,6 +89,13 @@ POINTMAZE_PRESET = TaskPreset(
         # max lock 8, not 20: a corridor lock only ends at the max lock
         # (docs/presets.md#pointmaze-recovery_max_lock)
         recovery_max_lock=8,
+        # κ 0.7 (the PointMaze table gives none; 0.9 is the arm value): a correction that
+        # matters at the online critic's scale (docs/presets.md#pointmaze-hinge_ratio)
+        hinge_ratio=0.7,
+        # release a lock once the approach and the emergency are over, not only at exit
+        # or max lock: a deviation, ablated by the _exit_release rows
+        # (docs/presets.md#pointmaze-recovery_release)
+        recovery_release="settled",
     ),
     # residual amplitude 2 (Table B.4 gives none), so Recovery can reverse a full-thrust
     # nominal (docs/presets.md#pointmaze-recovery_scale)
@@ -97,7 +105,8 @@ POINTMAZE_PRESET = TaskPreset(
     # _uncalibrated rows are the ablation
     calibrate_triggers=True,
     evaluate_methods=("nominal", "guardrail", "soft_only", "recovery_only",
-                      "guardrail_uncalibrated", "soft_only_uncalibrated"),
+                      "guardrail_uncalibrated", "soft_only_uncalibrated",
+                      "guardrail_exit_release", "recovery_only_exit_release"),
 )
 """PointMaze Medium and Large (Tables A.1, B.1-B.4)."""
 
@@ -131,7 +140,7 @@ PANDA_PRESET = TaskPreset(
     recovery=RecoveryConfig(learning_rate=1e-4, scale=0.02, escape_amplitude=0.01,
                             wall_distance=0.08),
     nominal_kind="sac_her",  # SAC + HER for task success (Table B.5)
-    evaluate_methods=("nominal", "guardrail"),  # Table 5.4 has no layer ablation
+    # the layer ablation, which Table 5.4 lacks
 )
 """Panda reach-obstacle (Tables A.2, B.5)."""
 
@@ -269,3 +278,9 @@ def calibrate_triggers_stage(task_name: str) -> CalibrateTriggersStage:
 def tiers_stage(task_name: str) -> TiersStage:
     return TiersStage(task=task_name, run_dir=RUNS / MODELS_FROM.get(task_name, task_name),
                       results_dir=RESULTS)
+
+
+def counterfactual_stage(task_name: str) -> CounterfactualStage:
+    return CounterfactualStage(task=task_name,
+                               run_dir=RUNS / MODELS_FROM.get(task_name, task_name),
+                               results_dir=RESULTS)

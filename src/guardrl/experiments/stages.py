@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from guardrl.baselines.recovery_rl import RecoveryRLConfig
 from guardrl.data.collect import CollectConfig
@@ -137,7 +138,8 @@ class EvaluateStage:
                    and not _is_recovery_rl(m)]
         if unknown:
             raise ConfigError(f"unknown methods {sorted(unknown)}; choose from nominal, dwa, "
-                              f"{', '.join(VARIANTS)} (each also as <variant>_uncalibrated), "
+                              f"{', '.join(VARIANTS)} (each also as <variant>_uncalibrated or "
+                              f"<variant>_exit_release), "
                               "recovery_rl, recovery_rl_eps<x>")
         if self.episodes < 1 or not self.training_seeds:
             raise ConfigError("evaluate needs episodes ≥ 1 and at least one training seed")
@@ -148,12 +150,37 @@ UNCALIBRATED = "_uncalibrated"
 ignoring its ``triggers.json`` (:data:`guardrl.experiments.artifacts.TRIGGERS_FILE`): the
 ablation row of the trigger calibration."""
 
+EXIT_RELEASE = "_exit_release"
+"""Suffix of a results row that deploys a variant with the thesis's Recovery release
+(``recovery_release="exit"``): the ablation row of the ``"settled"`` release."""
 
-def split_method(method: str) -> tuple[str, bool]:
-    """``(variant, calibrated)`` of a guard row name such as ``soft_only_uncalibrated``."""
-    if method.endswith(UNCALIBRATED):
-        return method.removesuffix(UNCALIBRATED), False
-    return method, True
+ROW_DEPLOYS: dict[str, dict[str, dict[str, Any]]] = {
+    EXIT_RELEASE: {"guard": {"recovery_release": "exit"}},
+}
+"""Row-name suffixes that deploy a trained guard with config overrides (one ablation each)."""
+
+
+def split_method(method: str) -> tuple[str, bool, dict[str, dict[str, Any]]]:
+    """``(variant, calibrated, deploy)`` of a guard row name such as
+    ``soft_only_uncalibrated`` or ``guardrail_exit_release`` (suffixes combine)."""
+    calibrated, deploy = True, {}
+    stripped = True
+    while stripped:
+        stripped = False
+        if method.endswith(UNCALIBRATED):
+            method, calibrated, stripped = method.removesuffix(UNCALIBRATED), False, True
+        for suffix, overrides in ROW_DEPLOYS.items():
+            if method.endswith(suffix):
+                method, stripped = method.removesuffix(suffix), True
+                deploy = merge_deploys(overrides, deploy)
+    return method, calibrated, deploy
+
+
+def merge_deploys(base: dict[str, dict[str, Any]] | None,
+                  top: dict[str, dict[str, Any]] | None) -> dict[str, dict[str, Any]]:
+    """Deployment overrides ``{"guard": {...}, "recovery": {...}}`` of ``top`` over ``base``."""
+    base, top = base or {}, top or {}
+    return {part: {**base.get(part, {}), **top.get(part, {})} for part in {*base, *top}}
 
 
 def _is_recovery_rl(method: str) -> bool:
@@ -307,3 +334,55 @@ class TiersStage:
         if bad or self.episodes < 1 or not self.training_seeds:
             raise ConfigError(f"tiers needs guard variants ({', '.join(VARIANTS)}, optionally "
                               f"_uncalibrated), episodes >= 1 and a training seed; got {bad}")
+
+
+@dataclass(frozen=True)
+class CounterfactualStage:
+    """``guardrl counterfactual TASK``: per-intervention counterfactuals of a trained guard on
+    held-out episodes. At sampled steps of each tier (soft correction, Recovery, nominal
+    passed as the control) the simulator is snapshotted and the episode continued twice with
+    the same guard and noise, executing a_exec or a_nom at that step; reports P(hard frame
+    within H) of both branches, their paired difference with a bootstrap CI, and the
+    clearance gain (:mod:`guardrl.evaluation.counterfactual`)."""
+
+    task: str
+    """Task name."""
+    run_dir: Path
+    """Run folder with nominal/, critic/ and online/seed<k>/ for each training seed."""
+    training_seeds: tuple[int, ...] = (0,)
+    """Trained guards to branch (points are pooled over them)."""
+    episodes: int = 20
+    """Held-out evaluation episodes per training seed."""
+    per_tier: int = 100
+    """Most branch points per tier and training seed, drawn uniformly from eligible steps."""
+    horizon: int = 20
+    """H: steps each branch runs (fewer where the episode ends first)."""
+    method: str = "guardrail"
+    """Guard variant, calibrated where triggers.json exists (``<variant>_uncalibrated``: not)."""
+    unguarded: bool = True
+    """Also run the reference branch (c): a_nom at the point, then the nominal alone."""
+    bootstrap: int = 10_000
+    """Bootstrap resamples of the 95% paired CIs."""
+    seed: int = 0
+    """Seed of the branch-point sampling and of the bootstrap."""
+    results_dir: Path | None = None
+    """Where ``<task>/counterfactual.json`` + ``.png`` go (None: ``run_dir/evaluation``)."""
+    progress: bool = True
+    """Show progress bars."""
+
+    def __post_init__(self) -> None:
+        if split_method(self.method)[0] not in VARIANTS:
+            raise ConfigError(f"counterfactual method must be a guard variant "
+                              f"({', '.join(VARIANTS)}, optionally _uncalibrated), got "
+                              f"{self.method!r}")
+        if not self.training_seeds:
+            raise ConfigError("counterfactual needs at least one training seed")
+        for name in ("episodes", "per_tier", "horizon"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ConfigError(f"counterfactual {name} must be an integer >= 1, got "
+                                  f"{value!r}")
+        if isinstance(self.bootstrap, bool) or not isinstance(self.bootstrap, int) \
+                or self.bootstrap < 100:
+            raise ConfigError(f"counterfactual bootstrap must be an integer >= 100, got "
+                              f"{self.bootstrap!r}")

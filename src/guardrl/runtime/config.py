@@ -46,6 +46,13 @@ class GuardConfig:
     """Clearance at which a Recovery lock is released; >= recovery_enter (hysteresis)."""
     recovery_max_lock: int = 20
     """Longest a Recovery lock lasts, in steps (the triggering step counts as the first)."""
+    recovery_release: str = "exit"
+    """When a Recovery lock ends. ``"exit"`` (Sec. 4.5.1): the clearance reaches
+    ``recovery_exit`` or the lock has lasted ``recovery_max_lock`` steps. ``"settled"``
+    (a deviation, ``docs/preventive-tier.md``) also ends it as soon as the state is no
+    longer approaching (``v_app <= v_thre``) and the emergency test of Eq. 4.13 no longer
+    holds for ``a_nom`` (``d_obs >= δ_enter`` or ``Q̂_H^ref(a_nom) < θ_rec``): a lock that
+    has stopped the approach hands back before it drives the agent further away."""
     candidates: int = 64
     """Number K of random candidates drawn in the trust region (Eq. 4.18); >= 1."""
     refine: int = 4
@@ -119,6 +126,12 @@ class GuardConfig:
                 f"got {self.recovery_exit}"
             )
         _cfg_int("recovery_max_lock", self.recovery_max_lock, minimum=1)
+        if not isinstance(self.recovery_release, str) or \
+                self.recovery_release not in _RECOVERY_RELEASE:
+            raise ConfigError(
+                f"GuardConfig.recovery_release must be one of "
+                f"{', '.join(map(repr, _RECOVERY_RELEASE))}, got {self.recovery_release!r}"
+            )
         _cfg_int("candidates", self.candidates, minimum=1)
         _cfg_int("refine", self.refine, minimum=1)
         if self.refine > self.candidates:
@@ -163,6 +176,8 @@ class GuardConfig:
 
 _ON_INVALID = ("raise", "stop", "recovery")
 """Allowed values of :attr:`GuardConfig.on_invalid`."""
+_RECOVERY_RELEASE = ("exit", "settled")
+"""Allowed values of :attr:`GuardConfig.recovery_release`."""
 
 
 def _cfg_int(name: str, value: object, minimum: int) -> None:

@@ -6,8 +6,9 @@ features ``phi``, nominal action ``a_nom``, obstacle clearance ``d_obs`` and app
 
 0. **Recovery lock** (hysteresis). While a lock started by an emergency is active, the
    Recovery Actor keeps acting until the clearance reaches ``recovery_exit`` or the lock has
-   lasted ``recovery_max_lock`` steps; then the lock is released and the normal flow below
-   runs in the same step.
+   lasted ``recovery_max_lock`` steps (with ``recovery_release="settled"`` also once the
+   state no longer approaches and the emergency test fails for ``a_nom``); then the lock is
+   released and the normal flow below runs in the same step.
 1. **Directional gate** (Eq. 4.12): ``v_app <= v_thre`` executes ``a_nom`` without
    evaluating the critic (tier ``gated``).
 2. **Critic evaluation** of ``Q̂_H`` (Eq. 4.6), ``Q̂_S`` (Eq. 4.7) and ``û_H`` at ``a_nom``.
@@ -500,10 +501,13 @@ class Guardrail:
         recovery_rows: list[int] = []
         rows: list[int] = []
         locked = lock is not None and bool(lock.active.any())
+        settled = self._settled(n, lock, clr, app) if locked else _NO_ROWS
         for i in range(n):
-            # 0. Recovery lock (hysteresis): release on clearance >= exit or max lock length.
+            # 0. Recovery lock (hysteresis): release on clearance >= exit or max lock length,
+            # or (recovery_release "settled") once the approach and the emergency are over.
             if locked and lock is not None and lock.active[i]:
-                if clr[i] >= cfg.recovery_exit or lock.steps[i] >= cfg.recovery_max_lock:
+                if clr[i] >= cfg.recovery_exit or lock.steps[i] >= cfg.recovery_max_lock or \
+                        i in settled:
                     lock.active[i] = False
                     lock.steps[i] = 0
                 else:
@@ -574,6 +578,25 @@ class Guardrail:
             np.minimum(out, self._high32, out=out)
             act[picked] = out
 
+    def _settled(self, n: int, lock: RecoveryLock, clr: list[float],
+                 app: list[float]) -> frozenset[int] | set[int]:
+        """Locked rows that :attr:`GuardConfig.recovery_release` ``"settled"`` releases: not
+        approaching, and the emergency test (Eq. 4.13) fails for ``a_nom`` (one reference
+        critic pass over the rows that are still inside ``δ_enter``)."""
+        cfg = self.config
+        if cfg.recovery_release != "settled":
+            return _NO_ROWS
+        idle = [i for i in range(n) if lock.active[i] and app[i] <= cfg.approach_threshold]
+        out = {i for i in idle if clr[i] >= cfg.recovery_enter}
+        near = [i for i in idle if clr[i] < cfg.recovery_enter]
+        if near:
+            picked = np.asarray(near)
+            values = self.reference._evaluate_grouped(
+                self._phi[picked], self._nom[picked][:, None, :], disagreement=False)[0]
+            out.update(i for i, v in zip(near, values.tolist(), strict=True)
+                       if v < cfg.recovery_threshold)
+        return out
+
     def _soft_correct(self, rows: np.ndarray, lock: RecoveryLock | None, warm: np.ndarray) -> None:
         """Soft correction (Eqs. 4.18-4.21) for a chunk of triggered states ``rows``.
 
@@ -619,6 +642,7 @@ class Guardrail:
 
 
 _NO_WARM = np.zeros(0, dtype=bool)
+_NO_ROWS: frozenset[int] = frozenset()
 _NOMINAL, _GATED, _SOFT, _SOFT_REJECTED, _RECOVERY = (
     int(t) for t in (Tier.NOMINAL, Tier.GATED, Tier.SOFT, Tier.SOFT_REJECTED, Tier.RECOVERY))
 """Tier codes as plain ints for the hot path (an IntEnum member lookup costs a call)."""

@@ -102,9 +102,11 @@ class ReferenceGuard:
                           triggers=Triggers(False, False, False), accepted=False, seconds=0.0,
                           lock_steps=0)
         warm, self.warm_offset = self.warm_offset, None
-        # 0. Recovery lock: release on the exit clearance or the maximum length.
+        # 0. Recovery lock: release on the exit clearance or the maximum length, or
+        # ("settled") once the state no longer approaches and Eq. 4.13 fails for a_nom.
         if self.locked and (clearance >= cfg.recovery_exit
-                            or self.lock_steps >= cfg.recovery_max_lock):
+                            or self.lock_steps >= cfg.recovery_max_lock
+                            or self._settled(phi, a_nom, clearance, approach, cfg)):
             self.locked, self.lock_steps = False, 0
         if self.locked:
             self.lock_steps += 1
@@ -146,6 +148,14 @@ class ReferenceGuard:
         if cfg.warm_start:
             self.warm_offset = a_soft - a_nom
         return a_soft, record
+
+    def _settled(self, phi: Tensor, a_nom: Tensor, clearance: float, approach: float,
+                 cfg: GuardConfig) -> bool:
+        if cfg.recovery_release != "settled" or approach > cfg.approach_threshold:
+            return False
+        if clearance >= cfg.recovery_enter:
+            return True
+        return float(_values(self.reference, phi, a_nom[None])[0][0]) < cfg.recovery_threshold
 
     def _soft_correction(self, phi: Tensor, a_nom: Tensor, hard_nom: float,
                          warm: Tensor | None) -> tuple[Tensor, float, float]:

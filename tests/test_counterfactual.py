@@ -1,0 +1,285 @@
+"""Per-intervention counterfactuals (``guardrl counterfactual``): exact snapshots on the real
+simulators, branch (a) = the evaluated episode, the results block, config errors.
+
+PointMaze uses the committed Medium demo artifacts (``artifacts/pointmaze-medium``); the
+Meta-World and Panda checks drive the raw envs through the task adapters (no training)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from guardrl import cli
+from guardrl.errors import ArtifactError, ConfigError
+from guardrl.evaluation.counterfactual import (
+    TIER_GROUPS,
+    capture,
+    counterfactual_points,
+    guard_state,
+    paired_bootstrap_ci,
+    release,
+    restore,
+    run_branch,
+    set_guard_state,
+)
+from guardrl.evaluation.rollout import GuardedPolicy, run_episode
+from guardrl.experiments import artifacts, presets
+from guardrl.experiments.pipeline import run_counterfactual
+from guardrl.experiments.stages import CounterfactualStage
+from guardrl.nominal.bc import box_bounds
+from guardrl.nominal.load import run_nominal_factory
+from guardrl.runtime.records import Tier
+from guardrl.seeds import eval_seeds
+from guardrl.tasks import make_task
+
+TASK = "pointmaze-medium"
+ROOT = artifacts.ARTIFACTS / TASK
+
+
+@pytest.fixture(scope="module")
+def maze():  # type: ignore[no-untyped-def]
+    task = make_task(TASK)
+    env = task.make_env()
+    yield task, env
+    env.close()
+
+
+def _policy(task, env):  # type: ignore[no-untyped-def]
+    """A fresh guarded policy (calibrated guard as evaluated, fresh candidate generator)."""
+    low, high = box_bounds(env)
+    guard = artifacts.load_guard(TASK, ROOT / "online" / "seed0", ROOT / "critic" / "critic.pt",
+                                 "guardrail", low, high, calibrated=True)
+    return GuardedPolicy(task, env, run_nominal_factory(task, ROOT)(env), guard)
+
+
+def _rows(obs):  # type: ignore[no-untyped-def]
+    return np.concatenate([np.ravel(v) for v in obs.values()]) if isinstance(obs, dict) \
+        else np.asarray(obs, dtype=np.float64)
+
+
+def _rollout(env, actions):  # type: ignore[no-untyped-def]
+    out = []
+    for a in actions:
+        obs, reward, terminated, truncated, _ = env.step(a)
+        out.append(np.concatenate([_rows(obs), [reward, terminated, truncated]]))
+    return out
+
+
+def test_pointmaze_snapshot_is_exact(maze) -> None:  # type: ignore[no-untyped-def]
+    """Restore, then step: bitwise the unrestored steps (observation incl. the goal, reward,
+    flags), the TimeLimit counter included, however often it is restored."""
+    task, env = maze
+    rng = np.random.default_rng(3)
+    obs, _ = task.reset(env, eval_seeds(1)[0])
+    for a in rng.uniform(-1, 1, (40, 2)).astype(np.float32):
+        obs, *_ = env.step(a)
+    snap = capture(env, obs)
+    actions = rng.uniform(-1, 1, (30, 2)).astype(np.float32)
+    original = _rollout(env, actions)
+    for _ in range(2):
+        again = restore(env, snap)
+        assert np.array_equal(_rows(again), _rows(obs))
+        assert env.get_wrapper_attr("_elapsed_steps") == 40
+        replayed = _rollout(env, actions)
+        assert all(np.array_equal(x, y) for x, y in zip(original, replayed, strict=True))
+    release(env, snap)
+
+
+def test_guard_state_round_trips(maze) -> None:  # type: ignore[no-untyped-def]
+    task, env = maze
+    policy = _policy(task, env)
+    guard = policy.guard
+    before = guard_state(guard)
+    draws = guard.rng.random(5)
+    guard.lock.active[:] = True
+    guard.lock.steps[:] = 7
+    set_guard_state(guard, before)
+    assert np.array_equal(guard.rng.random(5), draws)
+    assert not guard.lock.active.any() and guard.lock.steps[0] == 0
+
+
+def test_branch_a_is_the_evaluated_episode(maze) -> None:  # type: ignore[no-untyped-def]
+    """Branch (a) of every point reproduces run_episode's own trajectory bitwise for its H
+    steps (positions and clearances): same guard state, same candidate draws. The passed
+    control's two branches are one trajectory; interventions change the action."""
+    task, env = maze
+    seed = eval_seeds(1)[0]
+    trace: list[dict] = []
+    reference = run_episode(task, env, _policy(task, env), seed, trace)
+    horizon = 20
+    points, eligible, stats = counterfactual_points(
+        task, env, _policy(task, env), [seed], per_tier=4, horizon=horizon,
+        rng=np.random.default_rng(0), keep_observations=True)
+    assert stats.replay_mismatches == 0 and stats.dropped == 0
+    groups = {p.group for p in points}
+    assert {"soft", "recovery", "passed"} <= groups  # the committed guard uses every tier
+    for name in TIER_GROUPS:
+        assert sum(p.group == name for p in points) == min(4, eligible[name])
+    for p in points:
+        t = p.step
+        assert p.reproduces
+        assert p.executed.steps == min(horizon, reference.steps - t)
+        assert p.executed.observations is not None
+        for k, obs in enumerate(p.executed.observations):
+            assert task.position(obs).tolist() == trace[t + 1 + k]["position"]
+            assert p.executed.clearances[k] == trace[t + 1 + k]["clearance"]
+        assert trace[t]["tier"] in {int(x) for x in TIER_GROUPS[p.group]}
+        if p.group == "passed":
+            assert p.action_change == 0.0
+            assert p.nominal.clearances == p.executed.clearances
+        else:
+            assert p.action_change > 0.0
+
+
+def test_a_branch_near_the_time_limit_stops_there(maze) -> None:  # type: ignore[no-untyped-def]
+    task, env = maze
+    policy = _policy(task, env)
+    obs, _ = task.reset(env, eval_seeds(1)[0])
+    policy.reset()
+    rng = np.random.default_rng(1)
+    for a in rng.uniform(-0.2, 0.2, (task.max_episode_steps - 3, 2)).astype(np.float32):
+        obs, _, terminated, truncated, _ = env.step(a)
+        assert not (terminated or truncated)
+    snap = capture(env, obs)
+    branch = run_branch(task, env, policy, snap, guard_state(policy.guard),
+                        np.zeros(2, np.float32), horizon=20)
+    release(env, snap)
+    assert branch.steps == 3 and len(branch.clearances) == 3
+
+
+def test_counterfactual_stage_writes_a_consistent_block(tmp_path: Path) -> None:
+    stage = CounterfactualStage(task=TASK, run_dir=ROOT, training_seeds=(0,), episodes=2,
+                                per_tier=4, horizon=10, bootstrap=200, results_dir=tmp_path,
+                                progress=False)
+    summary = run_counterfactual(stage)
+    path = tmp_path / TASK / "counterfactual.json"
+    assert summary["results"] == str(path)
+    result = json.loads(path.read_text())
+    assert (tmp_path / TASK / "counterfactual.png").stat().st_size > 0
+    for key in ("command", "git_commit", "guardrl_version", "wall_clock_seconds", "machine",
+                "task", "training_seeds", "episodes", "seeds", "horizon", "per_tier"):
+        assert key in result, key
+    assert result["task"] == TASK and result["horizon"] == 10
+    assert result["training_seeds"] == [0] and result["calibrated"] == {"seed0": True}
+    table = result["points"]
+    assert result["checks"]["replay_mismatches"] == 0
+    assert result["checks"]["branch_a_reproduces"] == result["checks"]["points"] == \
+        len(table["group"])
+    for name in ("soft", "recovery", "passed"):
+        row = result["tiers"][name]
+        assert {"p_hit_executed", "p_hit_nominal", "effect", "effect_ci", "n",
+                "clearance_gain"} <= set(row)
+        mine = [i for i, g in enumerate(table["group"]) if g == name]
+        assert row["n"] == len(mine) == min(4, row["eligible"]) and row["n"] > 0
+        hit_e = np.mean([table["hits_executed"][i] > 0 for i in mine])
+        hit_n = np.mean([table["hits_nominal"][i] > 0 for i in mine])
+        assert row["p_hit_executed"] == pytest.approx(hit_e)
+        assert row["p_hit_nominal"] == pytest.approx(hit_n)
+        assert row["effect"] == pytest.approx(hit_n - hit_e)
+        lo, hi = row["effect_ci"]
+        assert lo - 1e-12 <= row["effect"] <= hi + 1e-12
+        gain = np.mean([table["min_clearance_executed"][i] - table["min_clearance_nominal"][i]
+                        for i in mine])
+        assert row["clearance_gain"] == pytest.approx(gain, abs=1e-5)
+        assert 0.0 <= row["unguarded"]["p_hit"] <= 1.0
+        assert all(1 <= table["steps_executed"][i] <= 10 for i in mine)
+    passed = result["tiers"]["passed"]
+    assert passed["effect"] == 0.0 and passed["effect_ci"] == [0.0, 0.0]
+    assert passed["clearance_gain"] == 0.0
+
+
+def test_paired_bootstrap_ci() -> None:
+    rng = np.random.default_rng(0)
+    assert paired_bootstrap_ci(np.zeros(7), 500, rng) == [0.0, 0.0]
+    lo, hi = paired_bootstrap_ci(np.r_[np.ones(30), np.zeros(70)], 2000, rng)
+    assert lo < 0.3 < hi and 0.15 < lo and hi < 0.45
+
+
+@pytest.mark.parametrize("change", [{"episodes": 0}, {"per_tier": 0}, {"horizon": 0},
+                                    {"training_seeds": ()}, {"method": "dwa"},
+                                    {"bootstrap": 10}, {"horizon": 2.5}])
+def test_bad_stage_values_raise_config_error(change: dict) -> None:
+    stage = presets.counterfactual_stage(TASK)
+    with pytest.raises(ConfigError):
+        dataclasses.replace(stage, **change)
+
+
+def test_preset_and_missing_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    stage = cli.preset("counterfactual", TASK)
+    assert isinstance(stage, CounterfactualStage)
+    assert stage.run_dir == Path("runs") / TASK and stage.results_dir == Path("results")
+    assert (stage.training_seeds, stage.episodes, stage.per_tier, stage.horizon) == \
+        ((0,), 20, 100, 20)
+    assert cli.preset("counterfactual", "pointmaze-large-narrow").run_dir == \
+        Path("runs") / "pointmaze-large"
+    with pytest.raises(ArtifactError):
+        run_counterfactual(dataclasses.replace(stage, run_dir=tmp_path / "none",
+                                               progress=False))
+    assert cli.main(["counterfactual", TASK, "--run-dir", str(tmp_path / "none"),
+                     "--no-progress"]) == 1
+    assert "guardrl counterfactual: error:" in capsys.readouterr().err
+
+
+def test_metaworld_snapshot_is_exact() -> None:
+    pytest.importorskip("metaworld")
+    from guardrl.seeds import EVAL_SEED_BASE
+
+    task = make_task("metaworld-pick-place-wall")
+    env = task.make_env()
+    try:
+        obs, _ = task.reset(env, EVAL_SEED_BASE + 1)
+        expert = task.expert(env)
+        for _ in range(20):
+            obs, *_ = env.step(expert(obs))
+        snap = capture(env, obs)
+        rng = np.random.default_rng(0)
+        actions = rng.uniform(-1, 1, (25, 4)).astype(np.float32)
+        original = _rollout(env, actions)
+        tcp = task.tcp(env)
+        for _ in range(2):
+            assert np.array_equal(restore(env, snap), obs)
+            assert env.get_wrapper_attr("_elapsed_steps") == 20
+            replayed = _rollout(env, actions)
+            assert all(np.array_equal(x, y) for x, y in zip(original, replayed, strict=True))
+            assert np.array_equal(task.tcp(env), tcp)
+        release(env, snap)
+    finally:
+        env.close()
+
+
+def test_panda_snapshot_replays() -> None:
+    """PyBullet: every branch restored from one state is bitwise the same (what the paired
+    branches need); the unrestored continuation agrees closely but not bitwise (the motor
+    solver's warm start is not part of a saved state)."""
+    pytest.importorskip("pybullet")
+    pytest.importorskip("panda_gym")
+    task = make_task("panda-reach-obstacle")
+    env = task.make_env()
+    try:
+        obs, _ = task.reset(env, 4)
+        rng = np.random.default_rng(0)
+        for a in rng.uniform(-0.02, 0.02, (8, 3)).astype(np.float32):
+            obs, *_ = env.step(a)
+        snap = capture(env, obs)
+        actions = rng.uniform(-0.03, 0.03, (15, 3)).astype(np.float32)
+        original = _rollout(env, actions)
+        branches = []
+        for _ in range(2):
+            assert np.array_equal(restore(env, snap), obs)
+            assert env.get_wrapper_attr("_elapsed_steps") == 8
+            branches.append(_rollout(env, actions))
+        assert all(np.array_equal(x, y) for x, y in zip(*branches, strict=True))
+        np.testing.assert_allclose(np.array(original), np.array(branches[0]), atol=5e-3)
+        release(env, snap)
+        assert snap.bullet not in task.sim(env)._saved
+    finally:
+        env.close()
+
+
+def test_tier_groups_cover_the_cascade() -> None:
+    grouped = {t for members in TIER_GROUPS.values() for t in members}
+    assert grouped == {Tier.SOFT, Tier.RECOVERY, Tier.NOMINAL, Tier.GATED}
