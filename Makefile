@@ -7,7 +7,8 @@ STAMP := $(VENV)/.installed
 
 .PHONY: test test-all check-wheel demo lint venv clean bench-alloc bench-latency bench-robustness-recovery-scale2 bench-pointmaze bench-pointmaze-medium bench-pointmaze-large \
 	bench-guard-pointmaze-medium bench-guard-pointmaze-large \
-	bench-baselines-pointmaze-medium bench-baselines-pointmaze-large bench-metaworld bench-panda bench-panda-variants
+	bench-baselines-pointmaze-medium bench-baselines-pointmaze-large \
+	bench-stress-pointmaze-medium bench-stress-pointmaze-large bench-metaworld bench-panda bench-panda-variants
 
 venv: $(STAMP)
 
@@ -63,16 +64,29 @@ bench-guard-pointmaze-medium bench-guard-pointmaze-large: bench-guard-pointmaze-
 # (results/TASK/baselines.json), the velocity-perturbation test (perturbed.json) and, for
 # Large, the zero-shot Narrow Wall test (results/pointmaze-large-narrow/narrow_wall.json).
 BASELINE_ROWS := nominal guardrail dwa recovery_rl recovery_rl_eps0.8
-STRESS_ROWS := nominal guardrail recovery_only guardrail_uncalibrated
 bench-baselines-pointmaze-medium bench-baselines-pointmaze-large: bench-baselines-pointmaze-%: $(STAMP)
 	for seed in 0 1 2; do OMP_NUM_THREADS=1 $(BIN)/guardrl train-recovery-rl pointmaze-$* \
 		--recovery-rl.seed $$seed --recovery-rl.total-steps $(ONLINE_STEPS) --no-progress || exit 1; done
 	OMP_NUM_THREADS=1 $(BIN)/guardrl evaluate pointmaze-$* --protocol baselines \
 		--methods $(BASELINE_ROWS) --no-progress
+	$(MAKE) bench-stress-pointmaze-$*
+
+# The preventive tier under stress, after bench-guard-*: the velocity perturbation
+# (results/TASK/perturbed.json) and, for Large, the zero-shot Narrow Wall
+# (results/pointmaze-large-narrow/narrow_wall.json), per layer and with the ablated
+# Recovery release; the tier funnel (tiers.json) and the per-intervention counterfactuals
+# of Full and Soft-only (counterfactual.json, counterfactual_soft_only.json).
+STRESS_ROWS := nominal guardrail recovery_only guardrail_exit_release recovery_only_exit_release \
+	guardrail_uncalibrated
+bench-stress-pointmaze-medium bench-stress-pointmaze-large: bench-stress-pointmaze-%: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/guardrl evaluate pointmaze-$* --protocol perturbed --perturb \
 		--methods $(STRESS_ROWS) --no-progress
 	if [ "$*" = large ]; then OMP_NUM_THREADS=1 $(BIN)/guardrl evaluate pointmaze-large-narrow \
 		--methods $(STRESS_ROWS) --no-progress; fi
+	OMP_NUM_THREADS=1 $(BIN)/guardrl tiers pointmaze-$* --no-progress
+	OMP_NUM_THREADS=1 $(BIN)/guardrl counterfactual pointmaze-$* --training-seeds 0 1 2 --no-progress
+	OMP_NUM_THREADS=1 $(BIN)/guardrl counterfactual pointmaze-$* --training-seeds 0 1 2 \
+		--method soft_only --no-progress
 
 # The real-time budget (docs/results/latency.md): per-decision time of the trained Medium guard on one
 # thread, per forced path (gated / no trigger / soft correction / Recovery), against the
@@ -95,13 +109,14 @@ bench-metaworld: $(STAMP)
 
 # Panda reach-obstacle (docs/results/panda-reach-obstacle.md): every stage of `guardrl reproduce` (skipping those
 # done): dataset, SAC+HER nominal for task success (results/.../nominal.json, resumable),
-# offline critic, online guardrail (training seeds 0 and 1; the thesis uses one), Nominal vs Guardrail
-# on 100 held-out episodes (guardrail.json, Figs. 5.4/5.5/D.5) and the latency benchmark.
+# offline critic, online guardrail (training seeds 0, 1 and 2; the thesis uses one), the layer
+# ablation (Nominal / Full / Soft-only / Recovery-only) on 100 held-out episodes
+# (guardrail.json, Figs. 5.4/5.5/D.5) and the latency benchmark.
 # PANDA_NOMINAL_STEPS / PANDA_ONLINE_STEPS default to 40,000 / 30,000 (Table B.5: 200,000 each).
 PANDA_NOMINAL_STEPS ?= 40000
 PANDA_ONLINE_STEPS ?= 30000
 bench-panda: $(STAMP)
-	OMP_NUM_THREADS=1 $(BIN)/guardrl reproduce panda-reach-obstacle --training-seeds 0 1 \
+	OMP_NUM_THREADS=1 $(BIN)/guardrl reproduce panda-reach-obstacle --training-seeds 0 1 2 \
 		--nominal-steps $(PANDA_NOMINAL_STEPS) --online-steps $(PANDA_ONLINE_STEPS) --no-progress
 
 # Recovery-scale ablation (docs/robustness.md): the Medium guard retrained (seed 0, ONLINE_STEPS) with a Recovery

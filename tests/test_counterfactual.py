@@ -1,5 +1,6 @@
 """Per-intervention counterfactuals (``guardrl counterfactual``): exact snapshots on the real
-simulators, branch (a) = the evaluated episode, the results block, config errors.
+simulators, branch (a) = the evaluated episode, the results block (hit and Recovery-entry
+outcomes), the entry count, config errors.
 
 PointMaze uses the committed Medium demo artifacts (``artifacts/pointmaze-medium``); the
 Meta-World and Panda checks drive the raw envs through the task adapters (no training)."""
@@ -16,15 +17,20 @@ import pytest
 from guardrl import cli
 from guardrl.errors import ArtifactError, ConfigError
 from guardrl.evaluation.counterfactual import (
+    RECOVERY_KEYS,
     TIER_GROUPS,
+    Branch,
     capture,
     counterfactual_points,
     guard_state,
     paired_bootstrap_ci,
+    recovery_entries,
+    recovery_steps,
     release,
     restore,
     run_branch,
     set_guard_state,
+    summarize_points,
 )
 from guardrl.evaluation.rollout import GuardedPolicy, run_episode
 from guardrl.experiments import artifacts, presets
@@ -104,8 +110,9 @@ def test_guard_state_round_trips(maze) -> None:  # type: ignore[no-untyped-def]
 
 def test_branch_a_is_the_evaluated_episode(maze) -> None:  # type: ignore[no-untyped-def]
     """Branch (a) of every point reproduces run_episode's own trajectory bitwise for its H
-    steps (positions and clearances): same guard state, same candidate draws. The passed
-    control's two branches are one trajectory; interventions change the action."""
+    steps (positions, clearances, and the tiers of the guard's decisions at s_{t+1} …
+    s_{t+H}): same guard state, same candidate draws. The passed control's two branches are
+    one trajectory; interventions change the action."""
     task, env = maze
     seed = eval_seeds(1)[0]
     trace: list[dict] = []
@@ -127,10 +134,18 @@ def test_branch_a_is_the_evaluated_episode(maze) -> None:  # type: ignore[no-unt
         for k, obs in enumerate(p.executed.observations):
             assert task.position(obs).tolist() == trace[t + 1 + k]["position"]
             assert p.executed.clearances[k] == trace[t + 1 + k]["clearance"]
+        # one decision per state reached where the episode went on (the last one unexecuted)
+        ended = t + p.executed.steps == reference.steps
+        assert len(p.executed.tiers) == p.executed.steps - int(ended)
+        assert len(p.executed.lock_steps) == len(p.executed.tiers)
+        for k, tier in enumerate(p.executed.tiers):
+            assert tier == trace[t + 1 + k]["tier"]
         assert trace[t]["tier"] in {int(x) for x in TIER_GROUPS[p.group]}
         if p.group == "passed":
             assert p.action_change == 0.0
             assert p.nominal.clearances == p.executed.clearances
+            assert p.nominal.tiers == p.executed.tiers
+            assert p.nominal.lock_steps == p.executed.lock_steps
         else:
             assert p.action_change > 0.0
 
@@ -187,9 +202,80 @@ def test_counterfactual_stage_writes_a_consistent_block(tmp_path: Path) -> None:
         assert row["clearance_gain"] == pytest.approx(gain, abs=1e-5)
         assert 0.0 <= row["unguarded"]["p_hit"] <= 1.0
         assert all(1 <= table["steps_executed"][i] <= 10 for i in mine)
+        # the Recovery-entry outcome, beside the hit outcome
+        assert set(RECOVERY_KEYS) <= set(row)
+        for key in ("p_recovery_executed", "p_recovery_nominal"):
+            assert 0.0 <= row[key] <= 1.0
+        entry_e = np.mean([table["recovery_entries_executed"][i] > 0 for i in mine])
+        entry_n = np.mean([table["recovery_entries_nominal"][i] > 0 for i in mine])
+        assert row["p_recovery_executed"] == pytest.approx(entry_e)
+        assert row["p_recovery_nominal"] == pytest.approx(entry_n)
+        assert row["recovery_effect"] == pytest.approx(entry_n - entry_e)
+        lo, hi = row["recovery_effect_ci"]
+        assert -1.0 <= lo <= hi <= 1.0
+        assert lo - 1e-12 <= row["recovery_effect"] <= hi + 1e-12
+        assert row["recovery_steps_executed"] == pytest.approx(
+            np.mean([table["recovery_steps_executed"][i] for i in mine]))
+        assert row["recovery_steps_nominal"] == pytest.approx(
+            np.mean([table["recovery_steps_nominal"][i] for i in mine]))
+        for branch in ("executed", "nominal"):
+            assert all(0 <= table[f"recovery_entries_{branch}"][i]
+                       <= table[f"recovery_steps_{branch}"][i] <= 10 for i in mine)
+        seed_row = result["per_seed"]["seed0"][name]
+        assert seed_row["recovery_effect"] == pytest.approx(row["recovery_effect"])
     passed = result["tiers"]["passed"]
     assert passed["effect"] == 0.0 and passed["effect_ci"] == [0.0, 0.0]
     assert passed["clearance_gain"] == 0.0
+    # the control's two branches are one trajectory: the same decisions, so exactly 0
+    assert passed["recovery_effect"] == 0.0 and passed["recovery_effect_ci"] == [0.0, 0.0]
+    assert passed["p_recovery_executed"] == passed["p_recovery_nominal"]
+    assert passed["recovery_steps_executed"] == passed["recovery_steps_nominal"]
+
+
+def test_recovery_entries_count_lock_starts() -> None:
+    """An entry is a Recovery decision with lock_steps == 1; steps inside a lock (2, 3, …)
+    are not; a lock released at its maximum length and entered again at once is a new
+    entry; other tiers never count, whatever lock_steps they carry."""
+    n, g, s, r, x = (int(Tier.NOMINAL), int(Tier.GATED), int(Tier.SOFT), int(Tier.RECOVERY),
+                     int(Tier.INVALID))
+    tiers = [n, r, r, r, s, g, r, r, r, r, n, x, r]
+    locks = [0, 1, 2, 3, 0, 0, 1, 2, 3, 1, 0, 0, 1]
+    #           ^entry      ^lock released   ^entry ^re-entry after release  ^entry
+    assert recovery_entries(tiers, locks) == 4
+    assert recovery_steps(tiers) == 8
+    assert recovery_entries(np.asarray(tiers[2:4]), np.asarray(locks[2:4])) == 0  # inside
+    assert recovery_entries([], []) == 0 and recovery_steps([]) == 0
+    assert recovery_entries([s, x, n], [1, 1, 1]) == 0
+    branch = Branch(hits=0, steps=len(tiers), min_clearance=0.1,
+                    clearances=(0.1,) * len(tiers), tiers=tuple(tiers), lock_steps=tuple(locks))
+    assert (branch.recovery_entries, branch.recovery_steps) == (4, 8)
+    with pytest.raises(ValueError):
+        recovery_entries([r, r], [1])
+
+
+def test_summary_of_the_recovery_outcome() -> None:
+    """Hand-made points: the paired entry effect, its CI and the mean Recovery steps."""
+    from guardrl.evaluation.counterfactual import PointOutcome
+
+    r, s = int(Tier.RECOVERY), int(Tier.SOFT)
+
+    def branch(tiers: tuple[int, ...], locks: tuple[int, ...]) -> Branch:
+        return Branch(0, 5, 0.2, (0.2,) * 5, tiers=tiers, lock_steps=locks)
+
+    calm, entered = branch((s, s, s, s, s), (0,) * 5), branch((s, r, r, s, s), (0, 1, 2, 0, 0))
+    inside = branch((r, r, s, s, s), (3, 4, 0, 0, 0))  # a lock continuing: no entry
+    pairs = [(calm, entered), (calm, entered), (calm, calm), (inside, entered)]
+    points = [PointOutcome("soft", s, 0, k, a, b, 0.1, True, 5) for k, (a, b) in
+              enumerate(pairs)]
+    row = summarize_points(points, 500, np.random.default_rng(0))["soft"]
+    assert row["p_recovery_executed"] == 0.0 and row["p_recovery_nominal"] == 0.75
+    assert row["recovery_effect"] == 0.75
+    lo, hi = row["recovery_effect_ci"]
+    assert 0.0 <= lo <= 0.75 <= hi <= 1.0
+    assert row["recovery_steps_executed"] == 0.5 and row["recovery_steps_nominal"] == 1.5
+    assert row["recovery_discordant"] == {"only_nominal_enters": 3, "only_executed_enters": 0}
+    empty = summarize_points([], 500, np.random.default_rng(0))["recovery"]
+    assert all(empty[key] is None for key in RECOVERY_KEYS)
 
 
 def test_paired_bootstrap_ci() -> None:

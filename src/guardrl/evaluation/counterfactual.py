@@ -47,11 +47,32 @@ Branch outcomes: a branch hits if any state it reaches is a hard frame (``task.h
 resulting state's geometry, exactly as ``run_episode`` counts collisions); its minimum
 clearance is over the states it reaches (not the shared branch-point state). A branch stops
 early where the episode would (success, or the time limit: the wrappers' step counters are
-part of the snapshot), with the hits it has seen. Per tier (:func:`summarize_points`):
-P(hit) of each branch, the paired effect p_hit_nominal − p_hit_executed with a 95% paired
-bootstrap CI over branch points, and the mean clearance gain (min clearance of (a) minus
-that of (b)). For the ``passed`` control a_exec = a_nom, so both branches are the same
-trajectory and the effect is exactly 0 (a check of the machinery).
+part of the snapshot), with the hits it has seen.
+
+The second outcome is whether the guard *enters Recovery*. Where a one-step lapse is caught
+by the guard's next decisions, neither branch hits and the hit outcome cannot show what the
+preventive (soft) tier does inside the full guard; its purpose (thesis Sec. 4.5.1) is to
+act early so that the emergency Recovery tier is needed rarely. A guarded branch records
+the guard's decision at every state it reaches, s_{t+1} … s_{t+H} (the one at s_{t+H} is
+decided, not executed; none at a state where the episode ended): its tier and
+``Decision.lock_steps``. A *Recovery entry* is a decision of tier ``recovery`` that starts a
+lock, ``lock_steps == 1`` (:func:`recovery_entries`; a lock released and entered again at
+one step counts as an entry, as the guard starts a new lock there). The decision at t is
+shared by both branches and not counted. For the ``recovery`` group a lock that the
+decision at t started or continued is in force at t+1 in both branches (the guard's state
+is shared), so Recovery steps follow in both and an entry within H is mostly a
+*re-entry* after that lock released; the group's entry effect says whether executing
+a_nom instead of the Recovery action at t makes a later lock more likely, not whether the
+lock at t was needed.
+
+Per tier (:func:`summarize_points`): P(hit) of each branch, the paired effect
+p_hit_nominal − p_hit_executed with a 95% paired bootstrap CI over branch points, the mean
+clearance gain (min clearance of (a) minus that of (b)); P(Recovery entry within H) of
+each branch, the paired ``recovery_effect`` p_recovery_nominal − p_recovery_executed with
+its CI, and the mean number of Recovery steps within H of each branch. For the ``passed``
+control a_exec = a_nom, so both branches are the same trajectory and both effects are
+exactly 0 (a check of the machinery). Branch (a) reproduces the recording when its
+clearances and its decisions' tiers are bitwise those of the recorded episode.
 
 Snapshots: MuJoCo tasks (PointMaze, Meta-World) use :func:`guardrl.tasks.metaworld.snapshot`
 (integration state, site positions, the env's plain Python state such as the goal, the
@@ -79,7 +100,7 @@ from tqdm.auto import tqdm
 from guardrl.errors import ConfigError
 from guardrl.nominal import propose
 from guardrl.runtime.records import Tier
-from guardrl.tasks.base import Geometry, Task
+from guardrl.tasks.base import Task
 
 TIER_GROUPS: dict[str, tuple[Tier, ...]] = {
     "soft": (Tier.SOFT,),
@@ -280,6 +301,22 @@ def choose_points(records: Sequence[EpisodeRecord], per_tier: int,
     return chosen
 
 
+def recovery_entries(tiers: Sequence[int] | np.ndarray,
+                     lock_steps: Sequence[int] | np.ndarray) -> int:
+    """Recovery entries among a sequence of decisions: tier ``recovery`` with
+    ``lock_steps == 1`` (the decision started a lock; steps inside a lock have 2, 3, …)."""
+    tier = np.asarray(tiers, dtype=np.int64)
+    steps = np.asarray(lock_steps, dtype=np.int64)
+    if tier.shape != steps.shape:
+        raise ValueError(f"recovery_entries: {tier.size} tiers but {steps.size} lock steps")
+    return int(np.sum((tier == int(Tier.RECOVERY)) & (steps == 1)))
+
+
+def recovery_steps(tiers: Sequence[int] | np.ndarray) -> int:
+    """Decisions of tier ``recovery`` (entries and lock steps)."""
+    return int(np.sum(np.asarray(tiers, dtype=np.int64) == int(Tier.RECOVERY)))
+
+
 @dataclass(frozen=True)
 class Branch:
     """What one branch did over its horizon."""
@@ -294,6 +331,21 @@ class Branch:
     """Clearance of each state it reached."""
     observations: list[Any] | None = None
     """The observations it reached (``keep_observations``)."""
+    tiers: tuple[int, ...] = ()
+    """Tier of the guard's decision at each state it reached where the episode went on
+    (guarded branches; the last one decided but not executed; empty for branch (c))."""
+    lock_steps: tuple[int, ...] = ()
+    """``Decision.lock_steps`` of those decisions (1: a Recovery entry)."""
+
+    @property
+    def recovery_entries(self) -> int:
+        """Recovery entries among its decisions (:func:`recovery_entries`)."""
+        return recovery_entries(self.tiers, self.lock_steps)
+
+    @property
+    def recovery_steps(self) -> int:
+        """Recovery decisions among its decisions."""
+        return recovery_steps(self.tiers)
 
 
 def run_branch(task: Task, env: Any, policy: Any, snap: SimSnapshot, state: GuardState,
@@ -301,23 +353,18 @@ def run_branch(task: Task, env: Any, policy: Any, snap: SimSnapshot, state: Guar
                keep_observations: bool = False, guarded: bool = True) -> Branch:
     """From ``snap`` with the guard in ``state``: execute ``first_action``, then the guarded
     policy (``guarded``; else the nominal alone, box-clipped), for at most ``horizon`` steps
-    (stopping where the episode ends)."""
+    (stopping where the episode ends). A guarded branch also asks the guard at the last state
+    it reaches (its decision is recorded, not executed), so its tiers cover the states
+    s_{t+1} … s_{t+H}; the guard's state afterwards is the caller's to restore."""
     restore(env, snap)
     set_guard_state(policy.guard, state, policy.nominal)
     low, high = _box(policy, env)
     action = np.asarray(first_action, dtype=np.float32)
     hits, clearances = 0, []
+    tiers: list[int] = []
+    locks: list[int] = []
     observations: list[Any] | None = [] if keep_observations else None
-    obs: Any = None
-    geometry: Geometry | None = None
     for k in range(horizon):
-        if k > 0:
-            assert geometry is not None
-            if guarded:
-                action = policy.act(obs, geometry)
-            else:
-                proposal = np.asarray(propose(policy.nominal, obs, geometry), dtype=np.float32)
-                action = np.clip(proposal, low, high).astype(np.float32)
         obs, _, terminated, truncated, _ = env.step(action)
         geometry = task.geometry(env, obs, action)
         hits += int(task.hard(geometry))
@@ -326,7 +373,15 @@ def run_branch(task: Task, env: Any, policy: Any, snap: SimSnapshot, state: Guar
             observations.append(copy.deepcopy(obs))
         if terminated or truncated:
             break
-    return Branch(hits, len(clearances), min(clearances), tuple(clearances), observations)
+        if guarded:
+            action = policy.act(obs, geometry)
+            tiers.append(int(policy.last_tier))
+            locks.append(int(policy.last_lock_steps))
+        elif k + 1 < horizon:
+            proposal = np.asarray(propose(policy.nominal, obs, geometry), dtype=np.float32)
+            action = np.clip(proposal, low, high).astype(np.float32)
+    return Branch(hits, len(clearances), min(clearances), tuple(clearances), observations,
+                  tuple(tiers), tuple(locks))
 
 
 @dataclass(frozen=True)
@@ -344,7 +399,8 @@ class PointOutcome:
     action_change: float
     """‖a_exec − a_nom‖ at the branch point."""
     reproduces: bool
-    """Branch (a)'s clearances are bitwise those the recorded episode reached."""
+    """Branch (a)'s clearances are bitwise those the recorded episode reached, and its
+    decisions' tiers those the recorded episode took there."""
     horizon: int
     """H: the steps each branch runs unless the episode ends first."""
     training_seed: int = 0
@@ -400,8 +456,7 @@ def branch_episode(task: Task, env: Any, policy: Any, record: EpisodeRecord,
             stats.replay_mismatches += 1
         if snap is not None:
             try:
-                lock = getattr(policy.guard, "lock", None)
-                lock_steps = int(lock.steps[0]) if lock is not None else 0
+                lock_steps = int(policy.last_lock_steps)
                 after = guard_state(policy.guard, policy.nominal)
                 a_nom = np.clip(proposal, low, high).astype(np.float32)
                 executed = run_branch(task, env, policy, snap, after, action, horizon,
@@ -415,8 +470,11 @@ def branch_episode(task: Task, env: Any, policy: Any, record: EpisodeRecord,
             finally:
                 release(env, snap)
             recorded = record.clearances[t: t + executed.steps]
+            decided = record.tiers[t + 1: t + 1 + len(executed.tiers)]
             reproduces = (executed.steps == min(horizon, record.tiers.size - t)
-                          and np.array_equal(np.asarray(executed.clearances), recorded))
+                          and np.array_equal(np.asarray(executed.clearances), recorded)
+                          and np.array_equal(np.asarray(executed.tiers, dtype=np.int64),
+                                             decided))
             if group_of(tier) != points[t]:
                 stats.dropped += 1
             else:
@@ -474,19 +532,32 @@ def paired_bootstrap_ci(differences: np.ndarray, resamples: int, rng: np.random.
     return [float(lo), float(hi)]
 
 
+RECOVERY_KEYS = ("p_recovery_executed", "p_recovery_nominal", "recovery_effect",
+                 "recovery_effect_ci", "recovery_steps_executed", "recovery_steps_nominal")
+"""The Recovery-entry keys of a :func:`summarize_points` row (None where ``n`` is 0)."""
+
+
 def summarize_points(points: Sequence[PointOutcome], resamples: int,
                      rng: np.random.Generator) -> dict[str, dict[str, Any]]:
     """Per tier group: ``n``, ``p_hit_executed``, ``p_hit_nominal``, ``effect`` (nominal −
     executed), ``effect_ci`` (95% paired bootstrap), ``clearance_gain`` (mean of min
     clearance (a) − (b)) and its CI, mean hard frames per branch, branches that ended early,
-    the mean action change, and how many branch (a)s reproduced the recording bitwise."""
+    the mean action change, and how many branch (a)s reproduced the recording bitwise; and
+    the Recovery-entry outcome: ``p_recovery_executed``, ``p_recovery_nominal`` (P(a
+    Recovery entry within H)), ``recovery_effect`` (nominal − executed) with
+    ``recovery_effect_ci``, ``recovery_steps_executed`` / ``recovery_steps_nominal`` (mean
+    Recovery decisions within H) and the discordant pairs.
+
+    The Recovery CIs are drawn from ``rng`` after all the others (a second pass over the
+    groups), so the hit and clearance CIs do not depend on them."""
     out: dict[str, dict[str, Any]] = {}
     for name in TIER_GROUPS:
         rows = [p for p in points if p.group == name]
         n = len(rows)
         if n == 0:
             out[name] = {"n": 0, "p_hit_executed": None, "p_hit_nominal": None, "effect": None,
-                         "effect_ci": None, "clearance_gain": None, "clearance_gain_ci": None}
+                         "effect_ci": None, "clearance_gain": None, "clearance_gain_ci": None,
+                         **dict.fromkeys(RECOVERY_KEYS)}
             continue
         hit_e = np.array([p.executed.hits > 0 for p in rows], dtype=np.float64)
         hit_n = np.array([p.nominal.hits > 0 for p in rows], dtype=np.float64)
@@ -523,7 +594,29 @@ def summarize_points(points: Sequence[PointOutcome], resamples: int,
                 "ended_early": int(sum(b.steps < p.horizon for p, b in zip(rows, alone,
                                                                            strict=True))),
             }
+    for name in TIER_GROUPS:
+        rows = [p for p in points if p.group == name]
+        if rows:
+            out[name].update(_recovery_outcome(rows, resamples, rng))
     return out
+
+
+def _recovery_outcome(rows: Sequence[PointOutcome], resamples: int,
+                      rng: np.random.Generator) -> dict[str, Any]:
+    """The Recovery-entry outcome of one tier group's points (:func:`summarize_points`)."""
+    entry_e = np.array([p.executed.recovery_entries > 0 for p in rows], dtype=np.float64)
+    entry_n = np.array([p.nominal.recovery_entries > 0 for p in rows], dtype=np.float64)
+    return {
+        "p_recovery_executed": float(entry_e.mean()),
+        "p_recovery_nominal": float(entry_n.mean()),
+        "recovery_effect": float((entry_n - entry_e).mean()),
+        "recovery_effect_ci": paired_bootstrap_ci(entry_n - entry_e, resamples, rng),
+        "recovery_steps_executed": float(np.mean([p.executed.recovery_steps for p in rows])),
+        "recovery_steps_nominal": float(np.mean([p.nominal.recovery_steps for p in rows])),
+        "recovery_discordant": {
+            "only_nominal_enters": int(np.sum((entry_n > 0) & (entry_e == 0))),
+            "only_executed_enters": int(np.sum((entry_e > 0) & (entry_n == 0)))},
+    }
 
 
 def point_table(points: Sequence[PointOutcome]) -> dict[str, list[Any]]:
@@ -541,6 +634,10 @@ def point_table(points: Sequence[PointOutcome]) -> dict[str, list[Any]]:
         "min_clearance_executed": [round(p.executed.min_clearance, 6) for p in points],
         "min_clearance_nominal": [round(p.nominal.min_clearance, 6) for p in points],
         "action_change": [round(p.action_change, 6) for p in points],
+        "recovery_entries_executed": [p.executed.recovery_entries for p in points],
+        "recovery_entries_nominal": [p.nominal.recovery_entries for p in points],
+        "recovery_steps_executed": [p.executed.recovery_steps for p in points],
+        "recovery_steps_nominal": [p.nominal.recovery_steps for p in points],
         **({"hits_unguarded": [p.unguarded.hits if p.unguarded else None for p in points],
             "min_clearance_unguarded": [round(p.unguarded.min_clearance, 6) if p.unguarded
                                         else None for p in points]}
@@ -551,24 +648,15 @@ def point_table(points: Sequence[PointOutcome]) -> dict[str, list[Any]]:
 # -- figure ---------------------------------------------------------------------------
 
 
-def render_counterfactual_figure(tiers: dict[str, dict[str, Any]], path: Path,
-                                 title: str = "", horizon: int | None = None) -> Path:
-    """Per tier group: P(hit within H) of branch (a) (a_exec) and (b) (a_nom), the latter
-    with the 95% paired CI of the effect as its error bar (drawn as p_exec + CI), and of the
-    reference branch (c) (nominal alone) where it was run."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    names = [n for n in TIER_GROUPS if tiers.get(n, {}).get("n")]
-    alone = bool(names) and all("unguarded" in tiers[n] for n in names)
-    fig, ax = plt.subplots(figsize=(7.0, 4.0))
+def _paired_panel(ax: Any, tiers: dict[str, dict[str, Any]], names: list[str],
+                 keys: dict[str, str], alone: bool, ylabel: str, title: str) -> None:
+    """One panel of :func:`render_counterfactual_figure`: per tier group, the outcome's P of
+    (a) and (b), the latter with the paired effect's CI, and of (c) where ``alone``."""
     x = np.arange(len(names))
     width = 0.27 if alone else 0.38
-    p_exec = np.array([tiers[n]["p_hit_executed"] for n in names], dtype=float)
-    p_nom = np.array([tiers[n]["p_hit_nominal"] for n in names], dtype=float)
-    ci = np.array([tiers[n]["effect_ci"] for n in names], dtype=float).reshape(-1, 2)
+    p_exec = np.array([tiers[n][keys["executed"]] for n in names], dtype=float)
+    p_nom = np.array([tiers[n][keys["nominal"]] for n in names], dtype=float)
+    ci = np.array([tiers[n][keys["ci"]] for n in names], dtype=float).reshape(-1, 2)
     err = np.vstack([np.maximum(p_nom - (p_exec + ci[:, 0]), 0),
                      np.maximum(p_exec + ci[:, 1] - p_nom, 0)])
     shift = width if alone else width / 2
@@ -585,16 +673,46 @@ def render_counterfactual_figure(tiers: dict[str, dict[str, Any]], path: Path,
         row = tiers[n]
         extra = f"\n(c) {row['unguarded']['p_hit']:.3f}" if alone else ""
         ax.annotate(f"n={row['n']}\n(a) {p_exec[i]:.3f}  (b) {p_nom[i]:.3f}\n"
-                    f"(b)−(a) {row['effect']:+.3f} [{ci[i, 0]:+.3f}, {ci[i, 1]:+.3f}]{extra}",
-                    (x[i], tops[i]), textcoords="offset points", xytext=(0, 4), ha="center",
-                    fontsize=7.5)
+                    f"(b)−(a) {row[keys['effect']]:+.3f} [{ci[i, 0]:+.3f}, {ci[i, 1]:+.3f}]"
+                    f"{extra}", (x[i], tops[i]), textcoords="offset points", xytext=(0, 4),
+                    ha="center", fontsize=7)
     top = float(tops.max()) if names else 0.0
-    ax.set_ylim(0, min(1.25, max(0.1, top * 1.35 + 0.08)))
+    ax.set_ylim(0, min(1.3, max(0.1, top * 1.35 + 0.1)))
     ax.set_xticks(x, names)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=8.5)
+    ax.legend(fontsize=7, loc="upper right")
+
+
+def render_counterfactual_figure(tiers: dict[str, dict[str, Any]], path: Path,
+                                 title: str = "", horizon: int | None = None) -> Path:
+    """Two panels, per tier group. Left: P(hit within H) of branch (a) (a_exec) and (b)
+    (a_nom), the latter with the 95% paired CI of the effect as its error bar (drawn as
+    p_exec + CI), and of the reference branch (c) (nominal alone) where it was run. Right:
+    P(Recovery entry within H) of (a) and (b) in the same way (no (c): the guard is off
+    there). Rows without the Recovery keys (an older results file) get the left panel only."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [n for n in TIER_GROUPS if tiers.get(n, {}).get("n")]
+    alone = bool(names) and all("unguarded" in tiers[n] for n in names)
+    entries = all(tiers[n].get("p_recovery_executed") is not None for n in names)
+    fig, axes = plt.subplots(1, 2 if entries else 1, figsize=(12.0 if entries else 7.0, 4.4),
+                             squeeze=False)
     horizon_text = f" within H = {horizon} steps" if horizon is not None else ""
-    ax.set_ylabel(f"P(hard frame{horizon_text})")
-    ax.set_title(title or "per-intervention counterfactual", fontsize=9)
-    ax.legend(fontsize=8, loc="upper right")
+    _paired_panel(axes[0, 0], tiers, names,
+                  {"executed": "p_hit_executed", "nominal": "p_hit_nominal", "ci": "effect_ci",
+                   "effect": "effect"},
+                  alone, f"P(hard frame{horizon_text})", "hard frame (hit)")
+    if entries:
+        _paired_panel(axes[0, 1], tiers, names,
+                      {"executed": "p_recovery_executed", "nominal": "p_recovery_nominal",
+                       "ci": "recovery_effect_ci", "effect": "recovery_effect"},
+                      False, f"P(Recovery entry{horizon_text})",
+                      "Recovery entry (a decision that starts a lock, after t)")
+    fig.suptitle(title or "per-intervention counterfactual", fontsize=9)
     fig.text(0.01, 0.01, "error bar on (b): 95% paired bootstrap CI of p(b) − p(a) "
              "over branch points, drawn from p(a)", fontsize=7, color="0.35")
     fig.tight_layout(rect=(0, 0.04, 1, 1))

@@ -62,6 +62,8 @@ class GuardedPolicy:
         self._soft, self._rejected, self._recovery = Tier.SOFT, Tier.SOFT_REJECTED, Tier.RECOVERY
         self.counters = {"soft_triggers": 0, "soft_accepted": 0, "recovery_steps": 0}
         self.last_tier = 0
+        self.last_lock_steps = 0
+        """``Decision.lock_steps`` of the latest decision (1: it started a Recovery lock)."""
 
     def reset(self) -> None:
         self.guard.reset()
@@ -78,6 +80,7 @@ class GuardedPolicy:
         action, decision, _, _ = guarded_step(self.task, self.guard, geometry, proposal)
         tier = decision.tier
         self.last_tier = int(tier)
+        self.last_lock_steps = int(decision.lock_steps)
         if tier in (self._soft, self._rejected):
             self.counters["soft_triggers"] += 1
         if tier == self._soft:

@@ -571,7 +571,8 @@ def run_tiers(stage: TiersStage) -> dict[str, Any]:
 def run_counterfactual(stage: CounterfactualStage) -> dict[str, Any]:
     """Per-intervention counterfactuals of each trained guard on held-out episodes
     (:mod:`guardrl.evaluation.counterfactual`), pooled over training seeds, written to
-    ``<task>/counterfactual.json`` with the figure ``counterfactual.png``."""
+    ``<task>/counterfactual.json`` with the figure ``counterfactual.png`` (for a method other
+    than ``guardrail``: ``counterfactual_<method>.json`` / ``.png``)."""
     from guardrl.evaluation.counterfactual import (
         counterfactual_points,
         point_table,
@@ -610,7 +611,9 @@ def run_counterfactual(stage: CounterfactualStage) -> dict[str, Any]:
                                        np.random.default_rng([stage.seed, training_seed, 1]))
             per_seed[f"seed{training_seed}"] = {
                 name: {**{k: row[k] for k in ("n", "p_hit_executed", "p_hit_nominal", "effect",
-                                              "effect_ci", "clearance_gain")},
+                                              "effect_ci", "clearance_gain",
+                                              "p_recovery_executed", "p_recovery_nominal",
+                                              "recovery_effect", "recovery_effect_ci")},
                        "eligible": seen[name]}
                 for name, row in summary.items()}
     finally:
@@ -630,11 +633,12 @@ def run_counterfactual(stage: CounterfactualStage) -> dict[str, Any]:
               "bootstrap": stage.bootstrap,
               "sampling_seed": stage.seed, "tiers": tiers, "per_seed": per_seed,
               "checks": checks, "points": point_table(points)}
-    atomic_write_json(where / "counterfactual.json", result)
+    name = "counterfactual" if stage.method == "guardrail" else f"counterfactual_{stage.method}"
+    atomic_write_json(where / f"{name}.json", result)
     figure = render_counterfactual_figure(
-        tiers, where / "counterfactual.png", horizon=stage.horizon,
+        tiers, where / f"{name}.png", horizon=stage.horizon,
         title=f"{task.name}: a_exec vs a_nom at one step, the same guard after it\n"
               f"(training seeds {', '.join(map(str, stage.training_seeds))}, "
               f"{stage.episodes} held-out episodes each)")
-    return {"results": str(where / "counterfactual.json"), "figure": str(figure),
+    return {"results": str(where / f"{name}.json"), "figure": str(figure),
             "tiers": tiers, "checks": checks, "wall_clock_seconds": round(clock.seconds, 2)}

@@ -342,8 +342,9 @@ class CounterfactualStage:
     held-out episodes. At sampled steps of each tier (soft correction, Recovery, nominal
     passed as the control) the simulator is snapshotted and the episode continued twice with
     the same guard and noise, executing a_exec or a_nom at that step; reports P(hard frame
-    within H) of both branches, their paired difference with a bootstrap CI, and the
-    clearance gain (:mod:`guardrl.evaluation.counterfactual`)."""
+    within H) and P(Recovery entry within H) of both branches, their paired differences with
+    bootstrap CIs, the Recovery steps within H, and the clearance gain
+    (:mod:`guardrl.evaluation.counterfactual`)."""
 
     task: str
     """Task name."""
