@@ -190,6 +190,23 @@ SUITES: dict[str, list[dict[str, Any]]] = {
                  "trained" if kappa == "0.9" else f"kappa{kappa}", "seeker",
                  calibrated=True))),
     ],
+    # the same levers on an arm (Meta-World, Panda): trained thresholds unless calibrated
+    "arm": [
+        _row("nominal", "nominal"),
+        _row("Recovery-only", "recovery_only"),
+        _row("Recovery-only, settled release", "recovery_only", "settled"),
+        _row("Soft-only", "soft_only"),
+        _row("Full, as trained", "guardrail"),
+        _row("Full, κ 0.7", "guardrail", "kappa0.7"),
+        _row("Full, settled release", "guardrail", "settled"),
+        _row("Full, κ 0.7, settled release", "guardrail", "kappa0.7-settled"),
+        _row("Full, calibrated", "guardrail", calibrated=True),
+        _row("Soft-only, calibrated", "soft_only", calibrated=True),
+        _row("Full, calibrated, κ 0.7, settled release", "guardrail", "kappa0.7-settled",
+             calibrated=True),
+        _row("seeker: Full, as trained", "guardrail", proposer="seeker"),
+        _row("seeker: Full, κ 0.7, settled release", "guardrail", "kappa0.7-settled", "seeker"),
+    ],
     # the "settled" Recovery release (GuardConfig.recovery_release) on the same guards
     "release": [
         _row("nominal", "nominal"),

@@ -163,7 +163,8 @@ ROW_DEPLOYS: dict[str, dict[str, dict[str, Any]]] = {
 def split_method(method: str) -> tuple[str, bool, dict[str, dict[str, Any]]]:
     """``(variant, calibrated, deploy)`` of a guard row name such as
     ``soft_only_uncalibrated`` or ``guardrail_exit_release`` (suffixes combine)."""
-    calibrated, deploy = True, {}
+    calibrated = True
+    deploy: dict[str, dict[str, Any]] = {}
     stripped = True
     while stripped:
         stripped = False

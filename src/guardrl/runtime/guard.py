@@ -501,7 +501,7 @@ class Guardrail:
         recovery_rows: list[int] = []
         rows: list[int] = []
         locked = lock is not None and bool(lock.active.any())
-        settled = self._settled(n, lock, clr, app) if locked else _NO_ROWS
+        settled = self._settled(n, lock, clr, app) if locked and lock is not None else _NO_ROWS
         for i in range(n):
             # 0. Recovery lock (hysteresis): release on clearance >= exit or max lock length,
             # or (recovery_release "settled") once the approach and the emergency are over.
