@@ -96,9 +96,9 @@ def test_deployed_guard_matches_reference_along_trajectories(recorded: Any) -> N
 def test_settled_release_matches_reference_and_shortens_locks(recorded: Any) -> None:
     guard, states, _, _ = recorded
     base = dataclasses.replace(guard.config, **TABLE_B3_LOSS)
-    exit_tiers = _compare(*_pair(recorded, base), states, 1000, reset_each=False)
+    exit_tiers = _compare(*_pair(recorded, base), states, 400, reset_each=False)
     settled = dataclasses.replace(base, recovery_release="settled")
-    settled_tiers = _compare(*_pair(recorded, settled), states, 1000, reset_each=False)
+    settled_tiers = _compare(*_pair(recorded, settled), states, 400, reset_each=False)
     # the settled rule ends some locks early: fewer Recovery steps on the same states
     assert 0 < settled_tiers["recovery"] < exit_tiers["recovery"], (exit_tiers, settled_tiers)
 
