@@ -23,14 +23,18 @@ from guardrl.tasks import make_task
 
 ROOT = artifacts.ARTIFACTS / "pointmaze-medium"
 TOLERANCE = 1e-5
-TABLE_B3_LOSS = {"soft_loss_weight": 0.1, "action_weight": 1.0}
+TABLE_B3_LOSS = {"soft_loss_weight": 0.1, "action_weight": 1.0, "hinge_ratio": 0.9}
 """λ_S and λ_a of Table B.3. The demo guard's calibrated triggers come with λ_S = λ_a = 0
 (:data:`guardrl.training.calibration.SCALE_MATCHED_REFINEMENT`); then the loss is the hinge
 alone, whose gradient vanishes where the hinge is met, and the normalised step
 ∇L/(‖∇L‖ + ε) of Eq. 4.19 turns float32 rounding into a direction. The exact comparisons
 below use Table B.3's loss; :func:`test_unregularised_loss_matches_reference_in_tiers`
 bounds the calibrated one
-(same tiers everywhere; 4 of 300 forced corrections differ by more than 1e-5, at most 4e-3)."""
+(same tiers everywhere; 4 of 300 forced corrections differ by more than 1e-5, at most 4e-3).
+κ is the arm value 0.9 here, not the PointMaze preset's 0.7: with κ 0.7 the hinge and the
+λ_a / λ_S gradients cancel at many refined points (an interior optimum of Eq. 4.20), where
+the normalised step is again set by rounding (measured: actions differ by up to 1.2e-4 on
+forced corrections, same tiers); the slow test below covers the deployed config."""
 
 
 def _forced_soft(config: GuardConfig, **changes: Any) -> GuardConfig:
@@ -87,7 +91,8 @@ def _compare(fast: Guardrail, ref: ReferenceGuard, states: latency.RecordedState
 
 def test_deployed_guard_matches_reference_along_trajectories(recorded: Any) -> None:
     guard, states, _, _ = recorded
-    fast, ref = _pair(recorded, guard.config)
+    # the deployed thresholds and release with Table B.3's loss and κ (see TABLE_B3_LOSS)
+    fast, ref = _pair(recorded, dataclasses.replace(guard.config, **TABLE_B3_LOSS))
     tiers = _compare(fast, ref, states, len(states), reset_each=False)
     assert len(states) == 2000
     assert {"gated", "nominal", "recovery"} <= set(tiers), tiers  # the lock is exercised too
@@ -95,7 +100,7 @@ def test_deployed_guard_matches_reference_along_trajectories(recorded: Any) -> N
 
 def test_settled_release_matches_reference_and_shortens_locks(recorded: Any) -> None:
     guard, states, _, _ = recorded
-    base = dataclasses.replace(guard.config, **TABLE_B3_LOSS)
+    base = dataclasses.replace(guard.config, recovery_release="exit", **TABLE_B3_LOSS)
     exit_tiers = _compare(*_pair(recorded, base), states, 400, reset_each=False)
     settled = dataclasses.replace(base, recovery_release="settled")
     settled_tiers = _compare(*_pair(recorded, settled), states, 400, reset_each=False)
