@@ -41,6 +41,8 @@ ROW_TITLES = {
     "guardrail": "Ours (full guardrail)",
     "soft_only": "Soft-only",
     "recovery_only": "Hard-only (Recovery only)",
+    "guardrail_uncalibrated": "Ours, trained thresholds (uncalibrated)",
+    "soft_only_uncalibrated": "Soft-only, trained thresholds (uncalibrated)",
     "recovery_rl": "Recovery RL (training ε)",
 }
 
@@ -67,6 +69,7 @@ class PairedStage:
     instances: int = 150
     """K for ``paired`` (at most the evaluation pool's 150); ``mt1_official`` uses ≤ 50."""
     methods: tuple[str, ...] = ("nominal", "guardrail", "soft_only", "recovery_only",
+                                "guardrail_uncalibrated", "soft_only_uncalibrated",
                                 "recovery_rl_eps0.5", "recovery_rl_eps0.8")
     """Rows (method names of :func:`guardrl.experiments.artifacts.method_policy`)."""
     bootstrap: int = 10_000

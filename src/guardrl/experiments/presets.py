@@ -175,6 +175,9 @@ METAWORLD_PRESET = TaskPreset(
         imitation_weight=3.0, wall_distance=0.10, lift_amplitude=0.5, lift_distance=0.10,
         lift_weak_z=0.2),
     nominal_eval_episodes=150,  # the K = 150 paired pool
+    # calibrated triggers, as on PointMaze: on the selection pool they took the hard-frame
+    # ratio from 0.0085 to 0.0006 (docs/presets.md#metaworld-pick-place-wall-calibrate_triggers)
+    calibrate_triggers=True,
     recovery_rl=RecoveryRLConfig(total_steps=200_000),  # Table B.6's training protocol
 )
 """Meta-World pick-place-wall (Tables A.3, B.6)."""
