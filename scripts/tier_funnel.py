@@ -207,6 +207,10 @@ SUITES: dict[str, list[dict[str, Any]]] = {
         _row("seeker: Full, as trained", "guardrail", proposer="seeker"),
         _row("seeker: Full, κ 0.7, settled release", "guardrail", "kappa0.7-settled", "seeker"),
     ],
+    "arm-seeker": [
+        _row("seeker: Full, calibrated", "guardrail", proposer="seeker", calibrated=True),
+        _row("seeker: Recovery-only", "recovery_only", proposer="seeker"),
+    ],
     # the "settled" Recovery release (GuardConfig.recovery_release) on the same guards
     "release": [
         _row("nominal", "nominal"),
