@@ -80,7 +80,8 @@ class GuardedPolicy:
         action, decision, _, _ = guarded_step(self.task, self.guard, geometry, proposal)
         tier = decision.tier
         self.last_tier = int(tier)
-        self.last_lock_steps = int(decision.lock_steps)
+        # a guardrail's Decision has lock_steps; a Recovery RL switch's decision has none
+        self.last_lock_steps = int(getattr(decision, "lock_steps", 0))
         if tier in (self._soft, self._rejected):
             self.counters["soft_triggers"] += 1
         if tier == self._soft:
