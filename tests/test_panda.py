@@ -292,7 +292,7 @@ def test_every_stage_runs_on_pybullet(tmp_path) -> None:  # type: ignore[no-unty
         presets.evaluate_stage(TASK), run_dir=run, training_seeds=(0,), episodes=2,
         results_dir=tmp_path / "results", progress=False))
     result = json.loads(Path(evaluation["results"]).read_text())
-    assert set(result["methods"]) == {"nominal", "guardrail"}
+    assert set(result["methods"]) == {"nominal", "guardrail", "soft_only", "recovery_only"}
     assert any(f.endswith("distance_distribution.png") for f in evaluation["figures"])
     latency = pipeline.run_bench_latency(dataclasses.replace(
         presets.latency_stage(TASK), run_dir=run, states=50, results_dir=None))

@@ -32,3 +32,19 @@ def test_families_differ_where_the_tables_do() -> None:
     assert maze.guard.recovery_max_lock == 8 and panda.nominal_kind == "sac_her"
     assert presets.critic_config("panda-reach-obstacle").hard_discount == 0.50
     assert presets.critic_config("metaworld-pick-place-wall").soft_expectile == 0.8
+
+
+def test_row_names_name_their_ablation() -> None:
+    from guardrl.experiments.stages import merge_deploys, split_method
+
+    assert split_method("guardrail") == ("guardrail", True, {})
+    assert split_method("soft_only_uncalibrated") == ("soft_only", False, {})
+    exit_release = {"guard": {"recovery_release": "exit"}}
+    assert split_method("recovery_only_exit_release") == ("recovery_only", True, exit_release)
+    assert split_method("guardrail_exit_release_uncalibrated") == ("guardrail", False,
+                                                                   exit_release)
+    # a stage-wide deployment override keeps its other fields; the row's own field wins
+    merged = merge_deploys({"guard": {"hinge_ratio": 0.5, "recovery_release": "settled"},
+                            "recovery": {"scale": 1.0}}, exit_release)
+    assert merged == {"guard": {"hinge_ratio": 0.5, "recovery_release": "exit"},
+                      "recovery": {"scale": 1.0}}
