@@ -44,7 +44,7 @@ def _finish(args: list[str]) -> None:
     assert proc.returncode == 0, err.decode()[-2000:]
 
 
-@pytest.mark.slow  # ~20 s; `make test-all` (online kill-and-resume stays in `make test`)
+@pytest.mark.slow  # ~20 s; `make test-all`
 def test_killed_collection_resumes_to_the_same_dataset(tmp_path: Path) -> None:
     args = ["collect", "pointmaze-medium", "--collect.steps", "45000", "--no-progress"]
     killed, clean = tmp_path / "killed", tmp_path / "clean"
@@ -60,7 +60,7 @@ def test_killed_collection_resumes_to_the_same_dataset(tmp_path: Path) -> None:
     np.testing.assert_array_equal(a.soft, b.soft)
 
 
-@pytest.mark.slow  # 20+ s; online kill-and-resume stays in `make test`
+@pytest.mark.slow  # 20+ s; `make test-all`
 def test_killed_critic_training_resumes(tiny_run: Path, tmp_path: Path) -> None:
     args = ["train-critic", "pointmaze-medium", "--critic.steps", "3000",
             "--critic.hidden-dim", "32", "--critic.batch-size", "64", "--no-shuffled-control",
@@ -84,6 +84,7 @@ def test_killed_critic_training_resumes(tiny_run: Path, tmp_path: Path) -> None:
         torch.testing.assert_close(resumed.hard_risk(phi, a), fresh.hard_risk(phi, a))
 
 
+@pytest.mark.slow  # ~10 s; `make test-all`
 def test_killed_online_learning_resumes(tiny_guard_run: Path, tmp_path: Path) -> None:
     run = tmp_path / "run"
     for part in ("dataset", "nominal", "critic"):
