@@ -100,7 +100,7 @@ from tqdm.auto import tqdm
 from guardrl.errors import ConfigError
 from guardrl.nominal import propose
 from guardrl.runtime.records import Tier
-from guardrl.tasks.base import Task
+from guardrl.tasks.base import Task, wrapper_chain
 
 TIER_GROUPS: dict[str, tuple[Tier, ...]] = {
     "soft": (Tier.SOFT,),
@@ -128,15 +128,6 @@ class SimSnapshot:
     """PyBullet state id of a Panda env (:meth:`PandaReachObstacleEnv.save_state`)."""
 
 
-def _wrapper_chain(env: gym.Env) -> list[Any]:
-    chain: list[Any] = []
-    current: Any = env
-    while isinstance(current, gym.Wrapper):
-        chain.append(current)
-        current = current.env
-    return chain
-
-
 def _scalars(obj: Any) -> dict[str, Any]:
     return {k: v for k, v in vars(obj).items()
             if isinstance(v, bool | int | float | np.number)}
@@ -156,7 +147,7 @@ def _kind(env: gym.Env) -> str:
 def capture(env: gym.Env, observation: Any) -> SimSnapshot:
     """Snapshot ``env``, whose latest observation is ``observation`` (release it with
     :func:`release`)."""
-    wrappers = tuple(_scalars(w) for w in _wrapper_chain(env))
+    wrappers = tuple(_scalars(w) for w in wrapper_chain(env))
     obs = copy.deepcopy(observation)
     if _kind(env) == "bullet":
         return SimSnapshot(obs, wrappers, bullet=int(env.unwrapped.save_state()))  # type: ignore[attr-defined]
@@ -174,7 +165,7 @@ def restore(env: gym.Env, snap: SimSnapshot) -> Any:
         from guardrl.tasks.metaworld import restore as restore_mujoco
 
         restore_mujoco(env, snap.mujoco)
-    for wrapper, fields in zip(_wrapper_chain(env), snap.wrappers, strict=True):
+    for wrapper, fields in zip(wrapper_chain(env), snap.wrappers, strict=True):
         for key, value in fields.items():
             setattr(wrapper, key, value)
     return copy.deepcopy(snap.observation)

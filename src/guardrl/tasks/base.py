@@ -146,3 +146,14 @@ class Task(abc.ABC):
     def hard(self, geometry: Geometry) -> bool:
         """c_hard of a state (Eq. 4.2)."""
         return bool(geometry.clearance <= self.thresholds.collision)
+
+
+def wrapper_chain(env: gym.Env) -> list[Any]:
+    """The wrappers around ``env``'s base environment, outermost first (what a snapshot of
+    the env must also capture: step counters, last observations)."""
+    chain: list[Any] = []
+    current: Any = env
+    while isinstance(current, gym.Wrapper):
+        chain.append(current)
+        current = current.env
+    return chain

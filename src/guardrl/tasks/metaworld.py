@@ -47,7 +47,7 @@ import numpy as np
 from guardrl.errors import ConfigError, InvalidInputError
 from guardrl.io import check_finite
 from guardrl.seeds import EVAL_SEED_BASE
-from guardrl.tasks.base import Geometry, SafetyThresholds, Task
+from guardrl.tasks.base import Geometry, SafetyThresholds, Task, wrapper_chain
 
 ENV_NAME = "pick-place-wall-v3"
 TRAIN_POOL_SEED = 7
@@ -254,15 +254,6 @@ _WRAPPER_FIELDS = ("_elapsed_steps", "episode_returns", "episode_lengths", "epis
                    "_has_reset", "_disable_render_order_enforcing")
 
 
-def _wrappers(env: gym.Env) -> list[Any]:
-    chain: list[Any] = []
-    current: Any = env
-    while isinstance(current, gym.Wrapper):
-        chain.append(current)
-        current = current.env
-    return chain
-
-
 def snapshot(env: gym.Env, observation: np.ndarray) -> Snapshot:
     """Capture ``env`` (whose latest observation is ``observation``) exactly."""
     import mujoco
@@ -272,7 +263,7 @@ def snapshot(env: gym.Env, observation: np.ndarray) -> Snapshot:
     physics = np.empty(mujoco.mj_stateSize(base.model, spec))
     mujoco.mj_getState(base.model, base.data, physics, spec)
     wrappers = tuple((i, {f: copy.deepcopy(getattr(w, f)) for f in _WRAPPER_FIELDS
-                          if f in vars(w)}) for i, w in enumerate(_wrappers(env)))
+                          if f in vars(w)}) for i, w in enumerate(wrapper_chain(env)))
     return Snapshot(physics=physics, site_pos=base.model.site_pos.copy(),
                     python=_python_state(base), wrappers=wrappers,
                     observation=np.array(observation, copy=True))
@@ -290,7 +281,7 @@ def restore(env: gym.Env, snap: Snapshot) -> np.ndarray:
     mujoco.mj_setState(base.model, base.data, snap.physics, spec)
     mujoco.mj_forward(base.model, base.data)
     mujoco.mj_setState(base.model, base.data, snap.physics, spec)  # mj_forward overwrote
-    chain = _wrappers(env)
+    chain = wrapper_chain(env)
     for i, fields in snap.wrappers:
         for key, value in fields.items():
             setattr(chain[i], key, copy.deepcopy(value))
