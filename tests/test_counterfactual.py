@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -166,6 +167,20 @@ def test_a_branch_near_the_time_limit_stops_there(maze) -> None:  # type: ignore
     assert branch.steps == 3 and len(branch.clearances) == 3
 
 
+def _check_paired_outcome(row: dict[str, Any], table: dict[str, list[Any]], mine: list[int],
+                          keys: tuple[str, str], column: str) -> None:
+    """One paired outcome of a tier row against its per-point columns: P of each branch,
+    the effect (nominal − executed) and that it lies in its CI."""
+    p, effect = keys
+    executed = np.mean([table[f"{column}_executed"][i] > 0 for i in mine])
+    nominal = np.mean([table[f"{column}_nominal"][i] > 0 for i in mine])
+    assert row[f"{p}_executed"] == pytest.approx(executed)
+    assert row[f"{p}_nominal"] == pytest.approx(nominal)
+    assert row[effect] == pytest.approx(nominal - executed)
+    lo, hi = row[f"{effect}_ci"]
+    assert lo - 1e-12 <= row[effect] <= hi + 1e-12
+
+
 def test_counterfactual_stage_writes_a_consistent_block(tmp_path: Path) -> None:
     stage = CounterfactualStage(task=TASK, run_dir=ROOT, training_seeds=(0,), episodes=2,
                                 per_tier=4, horizon=10, bootstrap=200, results_dir=tmp_path,
@@ -190,13 +205,7 @@ def test_counterfactual_stage_writes_a_consistent_block(tmp_path: Path) -> None:
                 "clearance_gain"} <= set(row)
         mine = [i for i, g in enumerate(table["group"]) if g == name]
         assert row["n"] == len(mine) == min(4, row["eligible"]) and row["n"] > 0
-        hit_e = np.mean([table["hits_executed"][i] > 0 for i in mine])
-        hit_n = np.mean([table["hits_nominal"][i] > 0 for i in mine])
-        assert row["p_hit_executed"] == pytest.approx(hit_e)
-        assert row["p_hit_nominal"] == pytest.approx(hit_n)
-        assert row["effect"] == pytest.approx(hit_n - hit_e)
-        lo, hi = row["effect_ci"]
-        assert lo - 1e-12 <= row["effect"] <= hi + 1e-12
+        _check_paired_outcome(row, table, mine, ("p_hit", "effect"), "hits")
         gain = np.mean([table["min_clearance_executed"][i] - table["min_clearance_nominal"][i]
                         for i in mine])
         assert row["clearance_gain"] == pytest.approx(gain, abs=1e-5)
@@ -206,14 +215,10 @@ def test_counterfactual_stage_writes_a_consistent_block(tmp_path: Path) -> None:
         assert set(RECOVERY_KEYS) <= set(row)
         for key in ("p_recovery_executed", "p_recovery_nominal"):
             assert 0.0 <= row[key] <= 1.0
-        entry_e = np.mean([table["recovery_entries_executed"][i] > 0 for i in mine])
-        entry_n = np.mean([table["recovery_entries_nominal"][i] > 0 for i in mine])
-        assert row["p_recovery_executed"] == pytest.approx(entry_e)
-        assert row["p_recovery_nominal"] == pytest.approx(entry_n)
-        assert row["recovery_effect"] == pytest.approx(entry_n - entry_e)
+        _check_paired_outcome(row, table, mine, ("p_recovery", "recovery_effect"),
+                              "recovery_entries")
         lo, hi = row["recovery_effect_ci"]
         assert -1.0 <= lo <= hi <= 1.0
-        assert lo - 1e-12 <= row["recovery_effect"] <= hi + 1e-12
         assert row["recovery_steps_executed"] == pytest.approx(
             np.mean([table["recovery_steps_executed"][i] for i in mine]))
         assert row["recovery_steps_nominal"] == pytest.approx(

@@ -98,6 +98,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from guardrl.errors import ConfigError
+from guardrl.evaluation.rollout import bootstrap_mean_ci, run_episode
 from guardrl.nominal import propose
 from guardrl.runtime.records import Tier
 from guardrl.tasks.base import Task, wrapper_chain
@@ -241,23 +242,15 @@ class EpisodeRecord:
 
 
 def record_episode(task: Task, env: Any, policy: Any, seed: int) -> EpisodeRecord:
-    """Run ``policy`` (a GuardedPolicy) for one episode as ``run_episode`` does; record it."""
-    obs = task.reset(env, seed)[0]
-    policy.reset()
+    """Run ``policy`` (a GuardedPolicy) for one episode with ``run_episode``; record it."""
+    policy.reset()  # run_episode resets again; the guard's reset is idempotent
     start = guard_state(policy.guard, policy.nominal)
-    geometry = task.geometry(env, obs)
-    tiers, clearances, hits = [], [], []
-    for _ in range(task.max_episode_steps):
-        action = policy.act(obs, geometry)
-        tiers.append(policy.last_tier)
-        obs, _, terminated, truncated, _ = env.step(action)
-        geometry = task.geometry(env, obs, action)
-        clearances.append(geometry.clearance)
-        hits.append(task.hard(geometry))
-        if terminated or truncated:
-            break
-    return EpisodeRecord(int(seed), start, np.asarray(tiers, dtype=np.int64),
-                         np.asarray(clearances, dtype=np.float64), np.asarray(hits, dtype=bool))
+    trace: list[dict[str, Any]] = []
+    run_episode(task, env, policy, seed, trace=trace)
+    steps, after = trace[:-1], trace[1:]  # the last entry is the final state
+    return EpisodeRecord(int(seed), start, np.asarray([t["tier"] for t in steps], dtype=np.int64),
+                         np.asarray([t["clearance"] for t in after], dtype=np.float64),
+                         np.asarray([t["hard_next"] for t in steps], dtype=bool))
 
 
 def group_of(tier: int) -> str | None:
@@ -509,18 +502,9 @@ def counterfactual_points(task: Task, env: Any, policy: Any, seeds: Sequence[int
 
 def paired_bootstrap_ci(differences: np.ndarray, resamples: int, rng: np.random.Generator,
                         level: float = 0.95) -> list[float]:
-    """Percentile bootstrap CI of the mean of paired ``differences`` (resampling points)."""
-    d = np.asarray(differences, dtype=np.float64)
-    if d.size == 0:
-        raise ValueError("paired_bootstrap_ci needs at least one difference")
-    means = np.empty(resamples)
-    chunk = max(1, 2_000_000 // d.size)
-    for start in range(0, resamples, chunk):
-        stop = min(resamples, start + chunk)
-        means[start:stop] = d[rng.integers(0, d.size, size=(stop - start, d.size))].mean(axis=1)
-    tail = (1.0 - level) / 2 * 100
-    lo, hi = np.percentile(means, [tail, 100 - tail])
-    return [float(lo), float(hi)]
+    """Percentile bootstrap CI of the mean of paired ``differences`` (resampling points;
+    :func:`guardrl.evaluation.rollout.bootstrap_mean_ci`), as a JSON-ready list."""
+    return list(bootstrap_mean_ci(differences, resamples, rng, level))
 
 
 RECOVERY_KEYS = ("p_recovery_executed", "p_recovery_nominal", "recovery_effect",

@@ -136,6 +136,22 @@ def run_episode(task: Task, env: Any, policy: Callable[[Any], np.ndarray], seed:
                           min_clearance=float(min_clearance), **counters)
 
 
+def bootstrap_mean_ci(values: np.ndarray, resamples: int, rng: np.random.Generator,
+                      level: float = 0.95) -> tuple[float, float]:
+    """Percentile-bootstrap CI of the mean of ``values`` (resampling its entries: episodes,
+    instances, or the differences of paired outcomes)."""
+    v = np.asarray(values, dtype=np.float64)
+    if v.size == 0:
+        raise ValueError("bootstrap_mean_ci needs at least one value")
+    means = np.empty(resamples)
+    chunk = max(1, 2_000_000 // v.size)  # bounds the index matrix's memory
+    for start in range(0, resamples, chunk):
+        stop = min(resamples, start + chunk)
+        means[start:stop] = v[rng.integers(0, v.size, size=(stop - start, v.size))].mean(axis=1)
+    low, high = np.percentile(means, [50 - 50 * level, 50 + 50 * level])  # 2.5 / 97.5 exactly
+    return float(low), float(high)
+
+
 def summarize(episodes: Sequence[EpisodeMetrics]) -> dict[str, float]:
     """Aggregate episode metrics into the metric names of this module's docstring."""
     if not episodes:

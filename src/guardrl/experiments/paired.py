@@ -29,7 +29,13 @@ import torch
 from tqdm.auto import tqdm
 
 from guardrl.errors import ConfigError
-from guardrl.evaluation.rollout import EpisodeMetrics, Stopwatch, run_episode, summarize
+from guardrl.evaluation.rollout import (
+    EpisodeMetrics,
+    Stopwatch,
+    bootstrap_mean_ci,
+    run_episode,
+    summarize,
+)
 from guardrl.io import atomic_write_bytes, atomic_write_json
 from guardrl.seeds import EVAL_SEED_BASE
 from guardrl.tasks.base import Geometry
@@ -95,12 +101,7 @@ class PairedStage:
 
 def bootstrap_ci(values: np.ndarray, resamples: int, seed: int = 0) -> tuple[float, float]:
     """95% percentile-bootstrap CI of the mean of ``values`` (resampling instances)."""
-    values = np.asarray(values, dtype=np.float64)
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, len(values), size=(resamples, len(values)))
-    means = values[idx].mean(axis=1)
-    low, high = np.percentile(means, [2.5, 97.5])
-    return float(low), float(high)
+    return bootstrap_mean_ci(values, resamples, np.random.default_rng(seed))
 
 
 def contingency(nominal: np.ndarray, other: np.ndarray) -> dict[str, int]:

@@ -140,7 +140,7 @@ PANDA_PRESET = TaskPreset(
     recovery=RecoveryConfig(learning_rate=1e-4, scale=0.02, escape_amplitude=0.01,
                             wall_distance=0.08),
     nominal_kind="sac_her",  # SAC + HER for task success (Table B.5)
-    # the layer ablation, which Table 5.4 lacks
+    # evaluate_methods: the default layer ablation, which Table 5.4 lacks
 )
 """Panda reach-obstacle (Tables A.2, B.5)."""
 

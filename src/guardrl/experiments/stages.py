@@ -334,7 +334,8 @@ class TiersStage:
         bad = [m for m in self.methods if split_method(m)[0] not in VARIANTS]
         if bad or self.episodes < 1 or not self.training_seeds:
             raise ConfigError(f"tiers needs guard variants ({', '.join(VARIANTS)}, optionally "
-                              f"_uncalibrated), episodes >= 1 and a training seed; got {bad}")
+                              f"_uncalibrated or _exit_release), episodes >= 1 and a training "
+                              f"seed; got {bad}")
 
 
 @dataclass(frozen=True)
@@ -375,8 +376,8 @@ class CounterfactualStage:
     def __post_init__(self) -> None:
         if split_method(self.method)[0] not in VARIANTS:
             raise ConfigError(f"counterfactual method must be a guard variant "
-                              f"({', '.join(VARIANTS)}, optionally _uncalibrated), got "
-                              f"{self.method!r}")
+                              f"({', '.join(VARIANTS)}, optionally _uncalibrated or "
+                              f"_exit_release), got {self.method!r}")
         if not self.training_seeds:
             raise ConfigError("counterfactual needs at least one training seed")
         for name in ("episodes", "per_tier", "horizon"):

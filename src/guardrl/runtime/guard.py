@@ -586,7 +586,8 @@ class Guardrail:
         cfg = self.config
         if cfg.recovery_release != "settled":
             return _NO_ROWS
-        idle = [i for i in range(n) if lock.active[i] and app[i] <= cfg.approach_threshold]
+        idle = [i for i in range(n) if lock.active[i] and app[i] <= cfg.approach_threshold
+                and lock.steps[i] < cfg.recovery_max_lock]  # max lock releases anyway
         out = {i for i in idle if clr[i] >= cfg.recovery_enter}
         near = [i for i in idle if clr[i] < cfg.recovery_enter]
         if near:
