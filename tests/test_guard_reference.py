@@ -33,8 +33,8 @@ bounds the calibrated one
 (same tiers everywhere; 4 of 300 forced corrections differ by more than 1e-5, at most 4e-3).
 κ is the arm value 0.9 here, not the PointMaze preset's 0.7: with κ 0.7 the hinge and the
 λ_a / λ_S gradients cancel at many refined points (an interior optimum of Eq. 4.20), where
-the normalised step is again set by rounding (measured: actions differ by up to 1.2e-4 on
-forced corrections, same tiers); the slow test below covers the deployed config."""
+the normalised step is again set by rounding (actions then differ by more than 1e-5 on
+some forced corrections, with the same tiers); the slow test below covers the deployed config."""
 
 
 def _forced_soft(config: GuardConfig, **changes: Any) -> GuardConfig:
