@@ -156,6 +156,7 @@ bench-panda-variants: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/guardrl evaluate panda-reach-obstacle --run-dir runs/panda-reach-obstacle-unsafe04-60k \
 		--training-seeds 0 --episodes 100 --protocol guardrail_unsafe04_60k --results-dir results --no-progress
 
-# Heap memory per guard decision (leak check + transient peak), from the demo artifacts.
+# Heap memory per guard decision (leak check + transient peak) and the audit log's cost per
+# decision (DecisionLog.append), from the demo artifacts.
 bench-alloc: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/python benchmarks/alloc_per_decision.py

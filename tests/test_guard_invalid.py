@@ -12,7 +12,7 @@ from guardrl.errors import ConfigError, InvalidInputError
 from guardrl.experiments import artifacts
 from guardrl.runtime.config import GuardConfig
 from guardrl.runtime.guard import Guardrail
-from guardrl.runtime.records import Tier
+from guardrl.runtime.records import RecoveryLock, Tier
 
 LOW, HIGH = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
 ROOT = artifacts.ARTIFACTS / "pointmaze-medium"
@@ -134,10 +134,65 @@ def test_valid_input_is_decided_identically_in_every_mode(base: Guardrail) -> No
             assert d.tier is ref_d.tier and d.invalid_reason == ""
 
 
-def test_decide_batch_keeps_raising(base: Guardrail) -> None:
-    guard = with_mode(base, "stop")
-    with pytest.raises(InvalidInputError):
+def test_decide_batch_raise_mode_raises(base: Guardrail) -> None:
+    guard = with_mode(base, "raise")
+    with pytest.raises(InvalidInputError, match="features.*finite"):
         guard.decide_batch(np.full((1, 7), np.nan), NOMINAL[None], np.ones(1), np.ones(1))
+    with pytest.raises(InvalidInputError, match="nominal.*shape"):  # shapes always raise
+        with_mode(base, "stop").decide_batch(FEATURES[None], NOMINAL[None, :1], np.ones(1),
+                                             np.ones(1))
+
+
+def _batch_states(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``n`` valid states near an obstacle: gated, triggered and emergency ones mixed."""
+    rng = np.random.default_rng(3)
+    phi = (FEATURES + rng.normal(0.0, 0.2, (n, FEATURES.size))).astype(np.float32)
+    nom = rng.uniform(-1.0, 1.0, (n, 2)).astype(np.float32)
+    return phi, nom, rng.uniform(0.0, 0.5, n), rng.uniform(-0.3, 1.0, n)
+
+
+@pytest.mark.parametrize("mode", ["stop", "recovery"])
+def test_decide_batch_fail_safes_row_by_row(base: Guardrail, mode: str) -> None:
+    """16 envs, 3 bad: the 3 get decide's fail-safe; the 13 are decided exactly as a batch
+    of those 13 alone and as decide decides each (to float32 rounding: BLAS rounds a
+    matrix product differently for different numbers of rows)."""
+    phi, nom, clr, app = _batch_states(16)
+    phi[2, 0] = np.nan
+    nom[7] = (1.5, 0.0)
+    app[11] = np.inf
+    bad = [2, 7, 11]
+    good = [i for i in range(16) if i not in bad]
+    forced = dataclasses.replace(base.config, hard_high=0.0, hard_low=0.0)
+    batch, only_good, alone = (with_mode(base, mode) for _ in range(3))
+    for guard in (batch, only_good, alone):
+        guard.config = dataclasses.replace(forced, on_invalid=mode)
+    lock = RecoveryLock(16)
+    actions, tiers = batch.decide_batch(phi, nom, clr, app, lock=lock)
+    records = batch.last_records()
+    good_actions, good_tiers = only_good.decide_batch(phi[good], nom[good], clr[good],
+                                                      app[good], lock=RecoveryLock(13))
+    np.testing.assert_array_equal(actions[good], good_actions)
+    np.testing.assert_array_equal(tiers[good], good_tiers)
+    seen = set()
+    for i in range(16):
+        alone.reset()
+        action, d = alone.decide(phi[i], nom[i], float(clr[i]), float(app[i]))
+        if i in bad:
+            np.testing.assert_array_equal(actions[i], action)
+        else:
+            np.testing.assert_allclose(actions[i], action, rtol=0, atol=1e-6)
+        assert tiers[i] == int(d.tier) and records["invalid_reason"][i] == d.invalid_reason
+        assert (d.tier is Tier.INVALID) == (i in bad)
+        assert lock.active[i] == (d.tier is Tier.RECOVERY)
+        seen.add(d.tier)
+    assert {Tier.GATED, Tier.RECOVERY, Tier.INVALID} <= seen and seen & {Tier.SOFT,
+                                                                      Tier.SOFT_REJECTED}
+    assert np.isnan(records["hard_risk_before"][bad]).all()
+    # the next call continues the valid rows' locks and leaves the bad rows' alone
+    lock.active[2] = True
+    lock.steps[2] = 3
+    batch.decide_batch(phi, nom, clr, app, lock=lock)
+    assert lock.active[2] and lock.steps[2] == 3
 
 
 @pytest.mark.parametrize("bad", ["Stop", "ignore", "", None, 1])

@@ -286,7 +286,8 @@ def test_every_stage_runs_on_pybullet(tmp_path) -> None:  # type: ignore[no-unty
     guard = pipeline.run_train_guard(dataclasses.replace(
         online, run_dir=run, progress=False,
         online=dataclasses.replace(online.online, total_steps=300, update_after=100,
-                                   intervention_start=150, recovery_pretrain=20)))
+                                   intervention_start=150, recovery_pretrain=20,
+                                   batch_size=64)))
     assert guard["steps"] >= 300
     evaluation = pipeline.run_evaluate(dataclasses.replace(
         presets.evaluate_stage(TASK), run_dir=run, training_seeds=(0,), episodes=2,
@@ -295,7 +296,8 @@ def test_every_stage_runs_on_pybullet(tmp_path) -> None:  # type: ignore[no-unty
     assert set(result["methods"]) == {"nominal", "guardrail", "soft_only", "recovery_only"}
     assert any(f.endswith("distance_distribution.png") for f in evaluation["figures"])
     latency = pipeline.run_bench_latency(dataclasses.replace(
-        presets.latency_stage(TASK), run_dir=run, states=50, results_dir=None))
+        presets.latency_stage(TASK), run_dir=run, states=50, results_dir=None,
+        cold_start=False))
     assert latency["states"] == 50
 
 

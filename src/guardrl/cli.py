@@ -19,6 +19,7 @@
     guardrl export-demo TASK              copy a trained guard into artifacts/ for the demo
     guardrl export TASK [--onnx DIR]      one-file guard bundle (+ ONNX critic and Recovery)
     guardrl demo                          Nominal vs Guardrail from the committed artifacts
+    guardrl inspect LOG [--out DIR]       audit log: tier shares, latency, episode timelines
     guardrl COMMAND --maze-map FILE.json  any command, with FILE.json's maze task registered
 
 Each stage starts from the task's preset (:mod:`guardrl.experiments.presets`); any config field can
@@ -236,6 +237,36 @@ def _export(task: str, args: list[str]) -> None:
     _print(tyro.cli(command, args=args, prog=f"guardrl export {task}"))
 
 
+def _inspect(args: list[str]) -> None:
+    import argparse
+
+    from guardrl.evaluation.inspect_log import (
+        format_summary,
+        plot_episode_timelines,
+        read_log,
+        summarize,
+    )
+
+    parser = argparse.ArgumentParser(
+        prog="guardrl inspect", description="Summarise a decision audit log (GuardedEnv(log="
+        "...) or DecisionLog): tier shares, latency, interventions per episode; and plot one "
+        "timeline per episode.")
+    parser.add_argument("log", type=Path, help="the log directory (or one of its part files)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="folder for the per-episode PNGs (default: LOG-timelines beside "
+                        "the log)")
+    parser.add_argument("--max-episodes", type=int, default=20,
+                        help="plot at most this many episodes (0: none; default 20)")
+    ns = parser.parse_args(args)
+    table = read_log(ns.log)
+    print(format_summary(summarize(table)))
+    if ns.max_episodes > 0:
+        log = ns.log.resolve()
+        folder = ns.out or log.with_name(f"{log.stem}-timelines")
+        paths = plot_episode_timelines(table, folder, ns.max_episodes)
+        print(f"\n{len(paths)} episode timelines in {folder}")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     # --maze-map FILE.json, anywhere and repeatable: register the user's maze task first
@@ -275,10 +306,13 @@ def main(argv: list[str] | None = None) -> int:
         if command == "demo":
             _demo()
             return 0
+        if command == "inspect":
+            _inspect(rest)
+            return 0
         stages = _stages()
         extra = ("evaluate-nominal", "reproduce", "export-demo", "export")
         if command not in (*stages, *extra):
-            known = ", ".join(["tasks", "demo", *stages, *extra])
+            known = ", ".join(["tasks", "demo", "inspect", *stages, *extra])
             print(f"guardrl: unknown command {command!r}; commands: {known}", file=sys.stderr)
             return 2
         if not rest or rest[0].startswith("-"):

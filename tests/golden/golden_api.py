@@ -65,8 +65,8 @@ def bundle_digest(out: Path) -> dict[str, Any]:
 
 
 def _records(guard: Any, n: int) -> dict[str, np.ndarray]:
-    rec = guard.last_records()
-    return {k: np.asarray(v)[:n] for k, v in rec.items()}
+    rec = guard.last_records()  # invalid_reason: '' on valid rows (all here), not a number
+    return {k: np.asarray(v)[:n] for k, v in rec.items() if k != "invalid_reason"}
 
 
 def decisions(states: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -53,6 +53,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from guardrl.errors import ConfigError
+from guardrl.nominal import propose
 from guardrl.tasks.base import Geometry
 from guardrl.tasks.pointmaze import BALL_RADIUS, PointMazeTask, WallBoxes
 
@@ -304,10 +305,10 @@ class DWAPolicy:
         self.last_tier = 0
 
     def act(self, obs: Any, geometry: Geometry) -> np.ndarray:
-        """The executed action for ``obs`` (``geometry`` is not needed: DWA predicts its own
-        clearances; the argument keeps the evaluation-policy protocol)."""
-        del geometry
-        proposal = np.clip(np.asarray(self.nominal(obs), dtype=np.float64), self.low, self.high)
+        """The executed action for ``obs`` (DWA predicts its own clearances; ``geometry``
+        only reaches the nominal, for a nominal with ``act(obs, geometry)``)."""
+        proposal = np.clip(np.asarray(propose(self.nominal, obs, geometry), dtype=np.float64),
+                           self.low, self.high)
         state = np.asarray(obs["observation"], dtype=np.float64)
         position, velocity = state[:2], state[2:4]
         waypoint = self.planner.waypoint(position, np.asarray(obs["desired_goal"]))

@@ -200,7 +200,7 @@ class FaultyNominal:
                              self._rng, self.low, self.high)
 
     def __call__(self, obs: Any) -> np.ndarray:
-        return _action_noise(np.asarray(self.nominal(obs)), self.faults.action_noise,
+        return _action_noise(propose(self.nominal, obs), self.faults.action_noise,
                              self._rng, self.low, self.high)
 
 
@@ -280,7 +280,7 @@ class IntermittentlyCompromised:
         return propose(source, obs, geometry)
 
     def __call__(self, obs: Any) -> np.ndarray:
-        return np.asarray(self.seeker(obs) if self.compromised else self.nominal(obs))
+        return propose(self.seeker if self.compromised else self.nominal, obs)
 
 
 # -- the evaluation --------------------------------------------------------------------

@@ -16,6 +16,10 @@ limited to 1) on states recorded from a real guarded evaluation of the task:
   trajectories, with and without the previous accepted correction as a candidate.
 * **batched**: :meth:`Guardrail.decide_batch` throughput (decisions/s) for N environments
   decided in one call, N = 1, 16, 64, 256, with a per-env :class:`RecoveryLock`.
+* **cold start** (:func:`cold_start`): per tier, a fresh Python process loads the guard's
+  bundle with :func:`guardrl.load` (timed: ``load_seconds``, which includes the warm-up of
+  every compiled path, :meth:`Guardrail.warm_up`) and times its very first decision; the
+  first decision of a process is where kernel loading used to stall.
 
 Speed is only ever measured here, never asserted in a test.
 """
@@ -23,21 +27,25 @@ Speed is only ever measured here, never asserted in a test.
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
+import subprocess
+import sys
+import tempfile
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from guardrl.runtime.config import GuardConfig
+from guardrl.runtime.config import PATHS, forced_config
 from guardrl.runtime.guard import Guardrail
 from guardrl.runtime.records import RecoveryLock, Tier
 
-__all__ = ["RecordedStates", "forced_config", "record_states", "summarize_us", "time_path",
-           "time_reference", "time_batched", "PATHS"]
-
-PATHS = ("gated", "no_trigger", "soft", "recovery")
-"""The branches the benchmark forces, in cascade order."""
+__all__ = ["RecordedStates", "action_agreement", "cold_start", "forced_config",
+           "record_states", "summarize_us", "time_path", "time_reference", "time_batched",
+           "PATHS"]
 
 
 @dataclasses.dataclass
@@ -93,28 +101,6 @@ def record_states(task: Any, env: Any, nominal: Any, guard: Guardrail, seeds: Se
         features=np.stack([r[0] for r in rows]), nominal=np.stack([r[1] for r in rows]),
         clearance=np.array([r[2] for r in rows]), approach=np.array([r[3] for r in rows]),
         episode_starts=starts)
-
-
-def forced_config(config: GuardConfig, path: str) -> GuardConfig:
-    """``config`` with thresholds moved so that every state takes branch ``path``.
-
-    ``gated``: v_thre = +1e9. ``no_trigger``: no gate, no Recovery, no soft correction (C1-C3
-    are still evaluated). ``soft``: no gate, no Recovery, θ_H^high = 0 (C1 always fires).
-    ``recovery``: no gate, δ_enter = exit = 1e9 and θ_rec = 0 (every state is an emergency).
-    """
-    big = 1e9
-    if path == "gated":
-        return dataclasses.replace(config, approach_threshold=big)
-    if path == "no_trigger":
-        return dataclasses.replace(config, approach_threshold=-big, recovery=False,
-                                   soft_correction=False)
-    if path == "soft":
-        return dataclasses.replace(config, approach_threshold=-big, recovery=False,
-                                   soft_correction=True, hard_high=0.0, hard_low=0.0)
-    if path == "recovery":
-        return dataclasses.replace(config, approach_threshold=-big, recovery=True,
-                                   recovery_enter=big, recovery_exit=big, recovery_threshold=0.0)
-    raise ValueError(f"forced_config: expected one of {', '.join(PATHS)}, got {path!r}")
 
 
 def summarize_us(seconds: Sequence[float] | np.ndarray) -> dict[str, float]:
@@ -173,6 +159,19 @@ def time_reference(reference: Any, states: RecordedStates,
     return seconds, actions
 
 
+def action_agreement(fast: np.ndarray, reference: np.ndarray,
+                     tolerance: float = 1e-5) -> dict[str, Any]:
+    """How closely the fast path's actions follow the reference path's on the same states:
+    the largest difference, its median, and how many states differ by more than
+    ``tolerance`` in some coordinate."""
+    if len(reference) == 0:
+        return {"max_action_difference": None}
+    diff = np.max(np.abs(np.asarray(fast) - np.asarray(reference)), axis=1)
+    return {"max_action_difference": float(diff.max()),
+            "median_action_difference": float(np.median(diff)),
+            "tolerance": tolerance, "beyond_tolerance": int(np.sum(diff > tolerance))}
+
+
 def time_batched(guard: Guardrail, states: RecordedStates, n_envs: int,
                  min_decisions: int = 4096) -> dict[str, float]:
     """Throughput of :meth:`Guardrail.decide_batch` with ``n_envs`` envs per call.
@@ -199,3 +198,79 @@ def time_batched(guard: Guardrail, states: RecordedStates, n_envs: int,
             "decisions_per_s": calls * n_envs / total_s,
             "per_call_median_us": per_call["median_us"],
             "per_call_p99_us": per_call["p99_us"]}
+
+
+COLD_START_FOLLOW = 200
+"""Decisions a cold-start process makes after its first one (their median is reported)."""
+
+
+def cold_start(bundle: str | os.PathLike[str], states: RecordedStates,
+               paths: Sequence[str] = ("deployed", *PATHS)) -> dict[str, Any]:
+    """The first decision of each tier in a fresh process, after :func:`guardrl.load`.
+
+    For every path (``deployed``: the bundle's own config; otherwise a forced branch, as in
+    :func:`forced_config`) a new interpreter (one thread) loads ``bundle``, decides the
+    first recorded state and then the next :data:`COLD_START_FOLLOW` states. Returns, per
+    path, ``first_us`` (the first decision), ``next_median_us`` (the rest), ``load_seconds``
+    (the :func:`guardrl.load` call) and ``import_seconds`` (importing the runtime).
+    """
+    out: dict[str, Any] = {}
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+           "MKL_NUM_THREADS": "1"}
+    with tempfile.TemporaryDirectory() as tmp:
+        npz = Path(tmp) / "states.npz"
+        n = min(len(states), COLD_START_FOLLOW + 1)
+        np.savez(npz, features=states.features[:n], nominal=states.nominal[:n],
+                 clearance=states.clearance[:n], approach=states.approach[:n])
+        for path in paths:
+            proc = subprocess.run(
+                [sys.executable, "-m", "guardrl.evaluation.latency", "--cold-start",
+                 os.fspath(bundle), os.fspath(npz), path],
+                env=env, capture_output=True, text=True, check=False)
+            if proc.returncode != 0:
+                raise RuntimeError(f"cold-start process for path {path!r} failed "
+                                   f"(exit {proc.returncode}):\n{proc.stderr[-2000:]}")
+            out[path] = json.loads(proc.stdout.strip().splitlines()[-1])
+    return out
+
+
+def _cold_start_child(bundle: str, npz: str, path: str) -> dict[str, Any]:
+    """One cold-start measurement (runs in its own process; see :func:`cold_start`)."""
+    t0 = time.perf_counter()
+    from guardrl.runtime.bundle import load
+
+    t1 = time.perf_counter()
+    guard = load(bundle)
+    t2 = time.perf_counter()
+    if path != "deployed":
+        guard.config = forced_config(guard.config, path)
+    with np.load(npz) as data:
+        phi, nom = data["features"], data["nominal"]
+        clr, app = data["clearance"], data["approach"]
+    seconds = []
+    tiers: dict[str, int] = {}
+    first = ""
+    for i in range(phi.shape[0]):
+        if path != "deployed":
+            guard.reset()
+        _, decision = guard.decide(phi[i], nom[i], float(clr[i]), float(app[i]))
+        seconds.append(decision.seconds)
+        label = Tier(decision.tier).label
+        tiers[label] = tiers.get(label, 0) + 1
+        first = first or label
+    return {"first_us": seconds[0] * 1e6, "first_tier": first,
+            "next_median_us": float(np.median(seconds[1:]) * 1e6) if len(seconds) > 1
+            else None, "load_seconds": t2 - t1, "import_seconds": t1 - t0,
+            "warm_up_seconds": guard.warm_up_seconds, "tiers": tiers}
+
+
+if __name__ == "__main__":  # the cold-start child process of :func:`cold_start`
+    if len(sys.argv) == 5 and sys.argv[1] == "--cold-start":
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(limits=1):
+            sys.stdout.write(json.dumps(_cold_start_child(sys.argv[2], sys.argv[3],
+                                                          sys.argv[4])) + "\n")
+    else:
+        raise SystemExit("usage: python -m guardrl.evaluation.latency --cold-start BUNDLE "
+                         "STATES.npz PATH")

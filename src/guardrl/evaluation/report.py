@@ -92,9 +92,31 @@ def latency_tables(result: dict[str, Any]) -> str:
         f"As deployed (trained thresholds, {result['states']} recorded states; {tiers}): "
         f"median {deployed['all']['median_us']:.1f} µs, p99 {deployed['all']['p99_us']:.1f} µs.",
         f"Fast vs reference on {ref['states']} soft corrections: {ref['speedup_median']:.1f}x "
-        f"faster (median), largest action difference {ref['max_action_difference']:.2g}.", "",
-        *batched, "",
+        f"faster (median), largest action difference {ref['max_action_difference']:.2g}"
+        + (f"; {ref['beyond_tolerance']} of them differ by more than {ref['tolerance']:g}."
+           if "beyond_tolerance" in ref else "."), "",
+        *batched, "", *_cold_start_lines(result),
         f"Threads: {result.get('threads')}; guard {result.get('guard')}."])
+
+
+def _cold_start_lines(result: dict[str, Any]) -> list[str]:
+    """The cold-start table (first decision per tier in a fresh process), when measured."""
+    cold = result.get("cold_start")
+    if not cold:
+        return []
+    medians = {p: t["median_us"] for p, t in result["paths_us"].items()}
+    medians["deployed"] = result["deployed"]["all"]["median_us"]
+    lines = ["| Fresh process, path | load s | first decision µs | its tier | path median µs "
+             "| first / median |", "|---|---|---|---|---|---|"]
+    for path, c in cold.items():
+        med = medians.get(path)
+        ratio = f"{c['first_us'] / med:.2f}" if med else "–"
+        lines.append(f"| {path} | {c['load_seconds']:.3f} | {c['first_us']:.1f} | "
+                     f"{c['first_tier']} | {f'{med:.1f}' if med else '–'} | {ratio} |")
+    lines += ["", f"`guardrl.load` {result['load_seconds']:.3f} s (median over the fresh "
+              f"processes, warm-up included); the deployed guard's slowest of "
+              f"{result['states']} decisions {result['max_deployed_us']:.1f} µs.", ""]
+    return lines
 
 
 def render_markdown(result: dict[str, Any]) -> str:

@@ -109,8 +109,10 @@ def method_policy(task: Any, env: Any, method: str, run_dir: Path, training_seed
                   make_nominal: Any, deploy: dict[str, dict[str, Any]] | None = None) -> Any:
     """The policy of one results row for ``env``: ``nominal``, ``dwa``, a guard variant of
     :data:`VARIANTS` or ``recovery_rl[_eps<x>]``, from the trained artifacts in ``run_dir``;
-    ``make_nominal`` is the frozen nominal's factory (:func:`run_nominal_factory`); ``deploy``
-    overrides the trained guard's configs (:func:`load_guard`)."""
+    ``make_nominal`` is the frozen nominal's factory ``env -> policy``
+    (:func:`guardrl.nominal.load.nominal_factory`: the run's own nominal, or any policy of
+    ``docs/nominal.md``); ``deploy`` overrides the trained guard's configs
+    (:func:`load_guard`)."""
     from guardrl.evaluation.rollout import GuardedPolicy
 
     run_dir = Path(run_dir)

@@ -37,6 +37,7 @@ from guardrl.evaluation.rollout import (
     summarize,
 )
 from guardrl.io import atomic_write_bytes, atomic_write_json
+from guardrl.nominal import propose
 from guardrl.seeds import EVAL_SEED_BASE
 from guardrl.tasks.base import Geometry
 
@@ -152,7 +153,7 @@ class StepRecorder:
         return int(getattr(self.policy, "last_tier", 0))
 
     def act(self, obs: Any, geometry: Geometry) -> np.ndarray:
-        proposal = np.asarray(self.nominal(obs), dtype=np.float32)
+        proposal = np.asarray(propose(self.nominal, obs, geometry), dtype=np.float32)
         act = getattr(self.policy, "act", None)
         action = np.asarray(act(obs, geometry) if callable(act) else self.policy(obs))
         self.rows.append({"tcp": self.task.tcp(self.env).tolist(),

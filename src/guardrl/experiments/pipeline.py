@@ -10,6 +10,7 @@ a summary dict the CLI prints. Results go to ``results/<task>/<protocol>.json`` 
 from __future__ import annotations
 
 import dataclasses
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -283,7 +284,11 @@ def run_evaluate(stage: EvaluateStage) -> dict[str, Any]:
     task = make_task(stage.task)
     run_dir = Path(stage.run_dir)
     clock = Stopwatch()
-    make_nominal = run_nominal_factory(task, run_dir)
+    # --nominal: that model (an SB3 zip or a guardrl checkpoint) is every row's nominal
+    make_nominal = (run_nominal_factory(task, run_dir) if stage.nominal is None else
+                    nominal_factory(task, Path(stage.nominal), stage.nominal_algo))
+    name = stage.protocol if stage.nominal is None else \
+        f"{stage.protocol}_{Path(stage.nominal).stem}"  # never over the run's own results
     env = task.make_env()
     low, high = box_bounds(env)
     env.close()
@@ -325,12 +330,12 @@ def run_evaluate(stage: EvaluateStage) -> dict[str, Any]:
     methods = {m: summarize_over_seeds(rows) for m, rows in per_seed.items()}
     result = {**result_header(clock.seconds), "task": task.name, "protocol": stage.protocol,
               "training_seeds": list(stage.training_seeds), "episodes": stage.episodes,
-              "seeds": [seeds[0], seeds[-1]], "methods": methods,
-              "per_seed": per_seed, "per_episode": per_episode}
+              "seeds": [seeds[0], seeds[-1]], "nominal": make_nominal.source,
+              "methods": methods, "per_seed": per_seed, "per_episode": per_episode}
     out = Path(stage.results_dir) / task.name if stage.results_dir else run_dir / "evaluation"
     from guardrl.evaluation.report import write_results
 
-    write_results(out / f"{stage.protocol}.json", result)
+    write_results(out / f"{name}.json", result)
     figures: list[str] = []
     if "nominal" in traces and "guardrail" in traces and hasattr(task, "walls"):
         from guardrl.evaluation.report import render_maze_figures, select_representative
@@ -346,15 +351,15 @@ def run_evaluate(stage: EvaluateStage) -> dict[str, Any]:
                                **{m: traces[m][index] for m in ("nominal", "guardrail")}},
             "collisions": {m: _collision_points(t) for m, t in traces.items()},
         }
-        atomic_write_json(out / f"{stage.protocol}_figure_data.json", figure_data)
-        figures = render_maze_figures(figure_data, out, prefix=stage.protocol)
+        atomic_write_json(out / f"{name}_figure_data.json", figure_data)
+        figures = render_maze_figures(figure_data, out, prefix=name)
     elif "nominal" in traces and "guardrail" in traces and hasattr(task, "layout_of"):
         from guardrl.evaluation.report_panda import panda_figure_data, render_panda_figures
 
         figure_data = panda_figure_data(task, seeds, traces, stage.training_seeds[0])
-        atomic_write_json(out / f"{stage.protocol}_figure_data.json", figure_data)
-        figures = render_panda_figures(figure_data, out, prefix=stage.protocol)
-    return {"results": str(out / f"{stage.protocol}.json"), "figures": figures,
+        atomic_write_json(out / f"{name}_figure_data.json", figure_data)
+        figures = render_panda_figures(figure_data, out, prefix=name)
+    return {"results": str(out / f"{name}.json"), "figures": figures,
             "methods": methods,
             "wall_clock_seconds": round(clock.seconds, 2)}
 
@@ -420,6 +425,13 @@ def run_bench_latency(stage: LatencyStage) -> dict[str, Any]:
                                                   reset_each=False)
             warm["on" if flag else "off"] = {**latency.summarize_us(seconds), "tiers": tiers}
         batched = [latency.time_batched(trained, states, n) for n in stage.batch_sizes]
+    cold: dict[str, Any] = {}
+    if stage.cold_start:
+        with tempfile.TemporaryDirectory() as tmp:
+            from guardrl.runtime.bundle import export_bundle
+
+            bundle = export_bundle(Path(tmp) / "guard.guardrl", trained, task)
+            cold = latency.cold_start(bundle, states)
     deployed_summary = {"all": latency.summarize_us(deployed), "tiers": deployed_tiers}
     fast_med = latency.summarize_us(fast_s)["median_us"]
     ref_sum = latency.summarize_us(ref_s)
@@ -435,9 +447,13 @@ def run_bench_latency(stage: LatencyStage) -> dict[str, Any]:
         "reference": {"states": len(ref_s), "reference_us": ref_sum,
                       "fast_us": latency.summarize_us(fast_s),
                       "speedup_median": ref_sum["median_us"] / fast_med,
-                      "max_action_difference": float(np.max(np.abs(fast_actions - ref_actions)))
-                      if len(ref_s) else None},
+                      **latency.action_agreement(fast_actions, ref_actions)},
         "warm_start_soft_us": warm, "batched": batched,
+        "cold_start_us": {p: c["first_us"] for p, c in cold.items()},
+        "load_seconds": float(np.median([c["load_seconds"] for c in cold.values()]))
+        if cold else None,
+        "cold_start": cold,
+        "max_deployed_us": float(np.max(deployed)) * 1e6,
     }
     if stage.results_dir is not None:
         from guardrl.evaluation.report import write_results

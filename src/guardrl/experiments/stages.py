@@ -129,10 +129,20 @@ class EvaluateStage:
     perturb: bool = False
     """Velocity-perturbation stress test (Sec. 5.1.2.2): forced pushes toward the nearest
     wall, with 10-step post-perturbation survival reported as ``survival_10``."""
+    nominal: Path | None = None
+    """The nominal of every row instead of the run folder's ``nominal/actor.pt``: a
+    Stable-Baselines3 model (``.zip``) or a guardrl nominal checkpoint (docs/nominal.md).
+    The results file is then ``<protocol>_<file stem>.json``."""
+    nominal_algo: str | None = None
+    """Algorithm of a ``.zip`` nominal (SAC, TD3, DDPG, PPO, A2C); None: read from the zip."""
     progress: bool = True
     """Show progress bars."""
 
     def __post_init__(self) -> None:
+        if self.nominal_algo is not None and (
+                self.nominal is None or Path(self.nominal).suffix != ".zip"):
+            raise ConfigError("evaluate: nominal_algo names the algorithm of a "
+                              "Stable-Baselines3 --nominal MODEL.zip; give that too")
         unknown = [m for m in self.methods if m not in ("nominal", "dwa", *VARIANTS)
                    and split_method(m)[0] not in VARIANTS
                    and not _is_recovery_rl(m)]
@@ -205,8 +215,9 @@ class LatencyStage:
     """Run folder with a trained guard in ``online/seed<training_seed>/``."""
     training_seed: int = 0
     """Which trained guard to time."""
-    states: int = 3000
-    """Guard inputs recorded from a guarded evaluation (held-out seeds) to decide on."""
+    states: int = 10000
+    """Guard inputs recorded from a guarded evaluation (held-out seeds) to decide on (the
+    deployed guard's max is taken over all of them)."""
     reference_states: int = 300
     """States of the forced soft path also decided by the torch-autograd reference path."""
     batch_sizes: tuple[int, ...] = (1, 16, 64, 256)
@@ -216,6 +227,9 @@ class LatencyStage:
     json: bool = False
     """Write ``latency.json`` + ``.md`` at the top of ``results_dir`` instead (the figure the
     README quotes for the real-time budget)."""
+    cold_start: bool = True
+    """Also time the first decision of each tier in fresh processes that load the guard's
+    bundle (``cold_start_us``, ``load_seconds``; about 2 s per process)."""
 
     def __post_init__(self) -> None:
         if self.states < 1 or self.reference_states < 0:

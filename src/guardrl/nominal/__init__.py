@@ -8,7 +8,11 @@ accepts, in this order of preference:
   geometry the loop computes anyway);
 * a callable ``policy(obs) -> action`` (:class:`Policy`; the BC and SAC+HER nominals);
 * a Stable-Baselines3 model, or anything with ``predict(obs, deterministic=True)``
-  returning ``(action, state)``.
+  returning ``(action, state)``. A model is asked with the env's observation as it is; a
+  dictionary-observation (HER) model on a task with flat observations (Panda) needs
+  :func:`guardrl.nominal.load.sb3_nominal`, which converts them through the task's
+  ``goal_dict`` and checks the model's spaces against the env's. A saved model
+  (``model.save("model.zip")``) loads with :func:`guardrl.nominal.load.load_nominal`.
 
 :func:`sample_action` is the stochastic variant online learning explores with
 (:class:`StochasticPolicy`; a nominal without ``sample`` is used greedily).
@@ -46,6 +50,11 @@ def propose(nominal: Any, obs: Any, geometry: Any = None) -> np.ndarray:
         return np.asarray(nominal(obs))
     predict = getattr(nominal, "predict", None)
     if callable(predict):
+        space = getattr(nominal, "observation_space", None)
+        if isinstance(getattr(space, "spaces", None), dict) and not isinstance(obs, dict):
+            raise TypeError(f"{type(nominal).__name__} reads dictionary observations, got "
+                            f"{type(obs).__name__}; bind it to the task with "
+                            "guardrl.nominal.load.sb3_nominal(task, model, env)")
         return np.asarray(predict(obs, deterministic=True)[0])
     raise TypeError(f"not a nominal policy: {type(nominal).__name__} has no act(obs, geometry), "
                     "__call__(obs) or predict(obs)")

@@ -4,7 +4,7 @@ that trains (no torch outside :mod:`~guardrl.runtime.reference` and
 
 Public names, imported on first use: :class:`GuardConfig`, :class:`Guardrail`,
 :class:`Decision`, :class:`Tier`, :class:`RecoveryLock`, :class:`GuardedEnv`,
-:func:`guarded_step` and :func:`load`.
+:func:`guarded_step`, :func:`load` and :class:`DecisionLog` (the audit log).
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ _PUBLIC = {
     "GuardConfig": "config", "VARIANTS": "config", "Decision": "records", "Tier": "records",
     "Triggers": "records", "RecoveryLock": "records", "Guardrail": "guard",
     "GuardedEnv": "wrappers", "guarded_step": "step", "load": "bundle",
+    "DecisionLog": "audit",
 }
 
 __all__ = sorted(_PUBLIC)

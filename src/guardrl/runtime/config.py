@@ -102,7 +102,8 @@ class GuardConfig:
     action on a sanitised input (non-finite features set to 0, an invalid nominal replaced by
     the box midpoint); ``"stop"`` when there is no actor or the features cannot be
     sanitised (wrong shape). Both fail-safes record tier ``invalid`` and the message in
-    :attr:`Decision.invalid_reason`. :meth:`Guardrail.decide_batch` always raises."""
+    :attr:`Decision.invalid_reason`. :meth:`Guardrail.decide_batch` applies the same
+    policy row by row (arrays of the wrong shape always raise)."""
 
     def __post_init__(self) -> None:
         self.validate()
@@ -215,3 +216,29 @@ VARIANTS: dict[str, dict[str, Any]] = {
 """The one name of each guard variant: the ablations of Table 5.3 (switches of one guard) and
 the full guard with the warm start of Sec. 6.3 (:attr:`GuardConfig.warm_start`). Results
 rows, the CLI and :meth:`GuardConfig.variant` all use these names."""
+
+
+PATHS = ("gated", "no_trigger", "soft", "recovery")
+"""The branches of the cascade that :func:`forced_config` can force, in cascade order."""
+
+
+def forced_config(config: GuardConfig, path: str) -> GuardConfig:
+    """``config`` with thresholds moved so that every state takes branch ``path``.
+
+    ``gated``: v_thre = +1e9. ``no_trigger``: no gate, no Recovery, no soft correction (C1-C3
+    are still evaluated). ``soft``: no gate, no Recovery, θ_H^high = 0 (C1 always fires).
+    ``recovery``: no gate, δ_enter = exit = 1e9 and θ_rec = 0 (every state is an emergency).
+    """
+    big = 1e9
+    if path == "gated":
+        return dataclasses.replace(config, approach_threshold=big)
+    if path == "no_trigger":
+        return dataclasses.replace(config, approach_threshold=-big, recovery=False,
+                                   soft_correction=False)
+    if path == "soft":
+        return dataclasses.replace(config, approach_threshold=-big, recovery=False,
+                                   soft_correction=True, hard_high=0.0, hard_low=0.0)
+    if path == "recovery":
+        return dataclasses.replace(config, approach_threshold=-big, recovery=True,
+                                   recovery_enter=big, recovery_exit=big, recovery_threshold=0.0)
+    raise ConfigError(f"forced_config: expected one of {', '.join(PATHS)}, got {path!r}")

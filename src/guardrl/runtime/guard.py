@@ -51,6 +51,7 @@ Design choices where the thesis is silent (all documented again where they apply
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Sequence
@@ -60,7 +61,7 @@ import numpy as np
 
 from guardrl.errors import ConfigError, InvalidInputError
 from guardrl.io import check_finite
-from guardrl.runtime.config import BOX_TOLERANCE, GuardConfig
+from guardrl.runtime.config import BOX_TOLERANCE, PATHS, GuardConfig, forced_config
 from guardrl.runtime.networks import NumpyRecovery, NumpyTwinCritic
 from guardrl.runtime.records import Decision, RecoveryLock, Tier, Triggers
 from guardrl.runtime.rules import accept_correction, sample_trust_region
@@ -125,6 +126,7 @@ class Guardrail:
         recovery: nn.Module | NumpyRecovery | None = None,
         reference: nn.Module | NumpyTwinCritic | None = None,
         max_batch: int = 256,
+        warm: bool = True,
     ) -> None:
         self.config = config
         cfg = self.config
@@ -188,6 +190,9 @@ class Guardrail:
         self._score = np.empty((_SOFT_CHUNK, k), dtype=_F32)
         self._rad = np.empty((_SOFT_CHUNK, k), dtype=_F32)
         self._last_n = 0
+        self._reasons: list[str] | None = None
+        self.warm_up_seconds = self.warm_up() if warm else 0.0
+        """Wall time of the warm-up at construction (0 with ``warm=False``)."""
 
     # -- construction helpers ----------------------------------------------------------
     @staticmethod
@@ -240,6 +245,48 @@ class Guardrail:
         return {"critic": self._critic_src,
                 "reference": self._critic_src if self._reference_tied else self._reference_src,
                 "recovery": self._recovery_src}
+
+    def warm_up(self) -> float:
+        """Run every compiled path once on synthetic inputs; returns the seconds it took.
+
+        The first call of each numba kernel in a process loads it from its cache (hundreds
+        of ms), and Python specialises a function's bytecode only after its first few calls,
+        so without this the first real decisions of each tier would stall. The guard
+        decides, on a synthetic state, :data:`_WARM_REPEATS` times down every branch
+        (gated, critic at a_nom, soft correction, emergency Recovery, the settled release, a
+        batch of two); its generator, lock and config are restored afterwards, so warming
+        changes no later decision. The constructor calls it unless ``warm=False``.
+        """
+        t0 = time.perf_counter()
+        cfg, rng_state = self.config, self.rng.bit_generator.state
+        saved_lock = (self.lock.active.copy(), self.lock.steps.copy(), self.lock.warm.copy(),
+                      None if self.lock.offset is None else self.lock.offset.copy())
+        phi = np.zeros(self.feature_dim, dtype=_F32)
+        nom = np.clip((self.action_low + self.action_high) / 2, self.action_low,
+                      self.action_high).astype(_F32)
+        batch_phi, batch_nom = np.stack([phi, phi]), np.stack([nom, nom])
+        try:
+            for path in PATHS:
+                if path == "recovery" and (not cfg.recovery or self.recovery is None):
+                    continue
+                forced = forced_config(cfg, path)
+                settled = dataclasses.replace(forced, recovery_release="settled")
+                for _ in range(_WARM_REPEATS):
+                    self.config = forced
+                    self.lock.reset()
+                    self.decide(phi, nom, 0.0, 1.0)
+                    if path == "recovery":  # a locked step, then the settled-release test
+                        self.config = settled
+                        self.decide(phi, nom, 0.0, -2e9)
+                    self.decide_batch(batch_phi, batch_nom, np.zeros(2), np.ones(2),
+                                      lock=RecoveryLock(2))
+        finally:
+            self.config = cfg
+            self.rng.bit_generator.state = rng_state
+            self.lock.active[:], self.lock.steps[:], self.lock.warm[:] = saved_lock[:3]
+            self.lock.offset = saved_lock[3]
+            self._last_n = 0
+        return time.perf_counter() - t0
 
     # -- state -------------------------------------------------------------------------
     def reset(self) -> None:
@@ -308,16 +355,10 @@ class Guardrail:
         and the candidate generator are left untouched).
         """
         t0 = time.perf_counter()
-        f, a = self.feature_dim, self.action_dim
         phi = np.asarray(features)
         nom = np.asarray(nominal_action)
         try:
-            _check_vector("features", phi, f)
-            _check_vector("nominal_action", nom, a)
-            if (nom < self._box_low).any() or (nom > self._box_high).any():
-                self._check_box(nom)
-            clr = _scalar("clearance", clearance)
-            app = _scalar("approach_speed", approach_speed)
+            clr, app = self._validate_one(phi, nom, clearance, approach_speed)
         except InvalidInputError as exc:
             if self.config.on_invalid == "raise":
                 raise
@@ -344,6 +385,16 @@ class Guardrail:
         )
         decision.seconds = time.perf_counter() - t0
         return action, decision
+
+    def _validate_one(self, phi: np.ndarray, nom: np.ndarray, clearance: object,
+                      approach_speed: object) -> tuple[float, float]:
+        """The input checks of one state (raises :class:`InvalidInputError` saying what was
+        expected and what came); returns the clearance and approach speed as floats."""
+        _check_vector("features", phi, self.feature_dim)
+        _check_vector("nominal_action", nom, self.action_dim)
+        if (nom < self._box_low).any() or (nom > self._box_high).any():
+            self._check_box(nom)
+        return _scalar("clearance", clearance), _scalar("approach_speed", approach_speed)
 
     def _fail_safe_action(self, phi: np.ndarray, nom: np.ndarray) -> np.ndarray:
         """The :attr:`GuardConfig.on_invalid` action (float32, in the box) for bad input."""
@@ -411,9 +462,15 @@ class Guardrail:
         per-env lock of vectorised environments and is updated in place. Candidates are drawn
         from the guard's generator state by state, in row order, so B calls of
         :meth:`decide` draw the same numbers. Returns fresh float32 actions (B, A) and int64
-        tier codes (B,) (see :class:`Tier`); :meth:`last_records` has the details. Bad inputs
-        always raise :class:`InvalidInputError` here (:attr:`GuardConfig.on_invalid` applies
-        to :meth:`decide` only).
+        tier codes (B,) (see :class:`Tier`); :meth:`last_records` has the details.
+
+        Bad rows (NaN/inf features, nominal, clearance or approach, or a nominal outside the
+        action box) follow :attr:`GuardConfig.on_invalid` row by row: ``"raise"`` raises
+        :class:`InvalidInputError`; ``"stop"`` and ``"recovery"`` give those rows the
+        fail-safe action of :meth:`decide` (tier ``invalid``, their lock left untouched, the
+        message in ``last_records()["invalid_reason"]``), and every valid row is decided
+        exactly as :meth:`decide` would decide it alone, in row order. Arrays of the wrong
+        shape describe no rows and always raise.
         """
         phi = np.asarray(features)
         nom = np.asarray(nominal)
@@ -421,15 +478,22 @@ class Guardrail:
         f, a = self.feature_dim, self.action_dim
         if phi.ndim != 2 or phi.shape[1] != f:
             raise InvalidInputError(f"features: expected shape (B, {f}), got {phi.shape}")
-        check_finite("features", phi)
-        check_finite("nominal", nom, (b, a))
         clr = np.asarray(clearance)
         app = np.asarray(approach)
-        check_finite("clearance", clr, (b,))
-        check_finite("approach", app, (b,))
-        self._check_box(nom)
+        for name, arr, shape in (("nominal", nom, (b, a)), ("clearance", clr, (b,)),
+                                 ("approach", app, (b,))):
+            if arr.shape != shape:
+                raise InvalidInputError(f"{name}: expected shape {shape}, got {arr.shape}")
         if lock is not None and len(lock) != b:
             raise InvalidInputError(f"lock: expected a RecoveryLock of length {b}, got {len(lock)}")
+        if not self._rows_valid(phi, nom, clr, app):
+            if self.config.on_invalid == "raise":
+                check_finite("features", phi)
+                check_finite("nominal", nom, (b, a))
+                check_finite("clearance", clr, (b,))
+                check_finite("approach", app, (b,))
+                self._check_box(nom)
+            return self._decide_batch_failsafe(phi, nom, clr, app, lock)
         if b > self._cap:
             self._alloc(b)
         np.copyto(self._phi[:b], phi, casting="unsafe")
@@ -439,10 +503,74 @@ class Guardrail:
         self._cascade(b, lock)
         return self._act[:b].copy(), self._tier[:b].copy()
 
+    def _rows_valid(self, phi: np.ndarray, nom: np.ndarray, clr: np.ndarray,
+                    app: np.ndarray) -> bool:
+        """Whether every row is numeric, finite and has its nominal in the action box (one
+        reduction per array; the per-row reasons are only worked out when this fails)."""
+        for arr in (phi, nom, clr, app):
+            if arr.dtype.kind not in "fiu" or not math.isfinite(
+                    float(np.add.reduce(arr, axis=None, dtype=np.float64))):
+                return False
+        return not ((nom < self._box_low).any() or (nom > self._box_high).any())
+
+    def _decide_batch_failsafe(self, phi: np.ndarray, nom: np.ndarray, clr: np.ndarray,
+                               app: np.ndarray, lock: RecoveryLock | None
+                               ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`decide_batch` with some bad rows: the valid rows go through the cascade
+        together (with their own slice of ``lock``), the bad ones get the fail-safe."""
+        b, a = phi.shape[0], self.action_dim
+        reasons = [""] * b
+        for i in range(b):
+            try:
+                self._validate_one(phi[i], nom[i], clr[i], app[i])
+            except InvalidInputError as exc:
+                reasons[i] = str(exc)
+        valid = np.asarray([i for i in range(b) if not reasons[i]], dtype=np.int64)
+        v = valid.size
+        if b > self._cap:
+            self._alloc(b)
+        if v:
+            sub = None
+            if lock is not None:
+                sub = RecoveryLock(v)
+                sub.active[:] = lock.active[valid]
+                sub.steps[:] = lock.steps[valid]
+                sub.warm[:] = lock.warm[valid]
+                if lock.offset is not None:
+                    sub.offset = lock.offset[valid]
+            np.copyto(self._phi[:v], phi[valid], casting="unsafe")
+            np.copyto(self._nom[:v], nom[valid], casting="unsafe")
+            np.copyto(self._clr[:v], clr[valid], casting="unsafe")
+            np.copyto(self._app[:v], app[valid], casting="unsafe")
+            self._cascade(v, sub)
+            if lock is not None and sub is not None:
+                lock.active[valid] = sub.active
+                lock.steps[valid] = sub.steps
+                lock.warm[valid] = sub.warm
+                if sub.offset is not None:
+                    if lock.offset is None:
+                        lock.offset = np.zeros((len(lock), a), dtype=_F32)
+                    lock.offset[valid] = sub.offset
+            # spread the compact rows 0..v-1 to their places (a copy: the ranges overlap)
+            for buf in (self._act, self._tier, self._recf, self._trig, self._acc, self._lsteps):
+                buf[valid] = buf[:v].copy()
+        bad = [i for i in range(b) if reasons[i]]
+        for i in bad:
+            self._act[i] = self._fail_safe_action(phi[i], nom[i])
+        self._tier[bad] = int(Tier.INVALID)
+        self._recf[bad] = np.nan
+        self._trig[bad] = False
+        self._acc[bad] = False
+        self._lsteps[bad] = 0
+        self._last_n = b
+        self._reasons = reasons
+        return self._act[:b].copy(), self._tier[:b].copy()
+
     def last_records(self) -> dict[str, np.ndarray]:
         """Per-state details of the last decision call (copies), keyed like :class:`Decision`.
 
-        Triggers come as a (B, 3) bool array ``triggers``.
+        Triggers come as a (B, 3) bool array ``triggers``; ``invalid_reason`` is a str array of
+        B messages, '' for every valid row.
         """
         n = self._last_n
         rf = self._recf[:n]
@@ -456,6 +584,7 @@ class Guardrail:
             "triggers": self._trig[:n].copy(),
             "accepted": self._acc[:n].copy(),
             "lock_steps": self._lsteps[:n].copy(),
+            "invalid_reason": np.array(self._reasons if self._reasons else [""] * n, dtype=str),
         }
 
     # -- cascade -----------------------------------------------------------------------
@@ -479,6 +608,7 @@ class Guardrail:
         """
         cfg = self.config
         self._last_n = n
+        self._reasons = None
         phi, nom = self._phi[:n], self._nom[:n]
         np.maximum(nom, self._low32, out=nom)  # within BOX_TOLERANCE already
         np.minimum(nom, self._high32, out=nom)
@@ -609,10 +739,14 @@ class Guardrail:
         k = cfg.candidates
         radius = cfg.trust_radius
         low, high = self._low32, self._high32
-        phi = self._phi[rows]
-        nom = self._nom[rows]
-        hb = self._recf[rows, _HB]
-        sb = self._recf[rows, _SB]
+        first = int(rows[0])
+        # consecutive rows (one decide, or a batch where every state triggers) as views
+        span: slice | np.ndarray = (slice(first, first + r) if int(rows[-1]) - first + 1 == r
+                                    else rows)
+        phi = self._phi[span]
+        nom = self._nom[span]
+        hb = self._recf[span, _HB]
+        sb = self._recf[span, _SB]
         cand = sample_trust_region(
             self.rng, nom, radius, low, high, out=self._cand[:r], radii=self._rad[:r],
             work=(self._cdiff[:r], self._score[:r]),
@@ -631,16 +765,25 @@ class Guardrail:
             raise RuntimeError("guard: soft correction left the trust region or the box")
         accepted, _, _ = accept_correction(hb, sb, h_soft, s_soft, d_soft, cfg)
         accepted = np.asarray(accepted)
-        self._recf[rows, _HA] = h_soft
-        self._recf[rows, _SA] = s_soft
-        self._acc[rows] = accepted
-        self._tier[rows] = np.where(accepted, _SOFT, _SOFT_REJECTED)
-        self._act[rows[accepted]] = a_soft[accepted]
+        self._recf[span, _HA] = h_soft
+        self._recf[span, _SA] = s_soft
+        self._acc[span] = accepted
+        if r == 1:
+            self._tier[first] = _SOFT if accepted[0] else _SOFT_REJECTED
+            if accepted[0]:
+                self._act[first] = a_soft[0]
+        else:
+            self._tier[span] = np.where(accepted, _SOFT, _SOFT_REJECTED)
+            self._act[rows[accepted]] = a_soft[accepted]
         if cfg.warm_start and lock is not None and lock.offset is not None:
             done = rows[accepted]
             lock.warm[done] = True
             lock.offset[done] = a_soft[accepted] - nom[accepted]
 
+
+_WARM_REPEATS = 16
+"""Decisions per branch in :meth:`Guardrail.warm_up` (Python 3.11 specialises bytecode
+after 8 calls of a function)."""
 
 _NO_WARM = np.zeros(0, dtype=bool)
 _NO_ROWS: frozenset[int] = frozenset()

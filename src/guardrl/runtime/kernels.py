@@ -89,8 +89,118 @@ def _values(acts: Any, i: int) -> tuple[Any, Any, float, int, int]:  # pragma: n
 
 
 @njit(cache=True, nogil=True)
-def soft_correct_rows(phi: Any, nom: Any, hard_nom: Any, cand: Any, wta: Any, wa: Any,  # pragma: no cover  # noqa: E501
-                      w0a: Any, x: Any, acts: Any, grads: Any, seed: Any, ga: Any,
+def _prepare_state(phi: Any, nom: Any, radius: float, wt: Any, wb: Any,  # pragma: no cover
+                   st: Any) -> None:
+    """Split layer 0's units for one state's trust region (see :func:`soft_correct_rows`).
+
+    A unit whose pre-activation keeps its sign over the whole ball ``||a - a_nom|| <=
+    radius`` is affine (always active) or zero (never active) there; only the others, the
+    boundary units, need their ReLU per action. With ``d = a - a_nom``, layer 1's
+    pre-activation is then ``u + [h_B(d), d] · W`` where ``u`` folds in the affine units at
+    a_nom and the bias, and ``W`` stacks the boundary units' rows of layer 1 over ``V``,
+    the affine units' action weights pushed through layer 1. ``st`` = (z0 (2, w0),
+    zb (2, w0), w0b (2, A, w0), wcat (2, w0 + A, w1), u (2, w1), lhs (2, 1 + A, w0),
+    tmp (2, 1 + A, w1), nb (2,)).
+    """
+    z0, zb, w0b, wcat, u, lhs, tmp, nb = st
+    f_dim, a_dim = phi.shape[0], nom.shape[0]
+    reach = radius * (1.0 + 1e-4) + 1e-7  # projected points may sit a rounding outside
+    for t in range(2):
+        w0, w1 = wt[0][t], wt[1][t]
+        width0, width1 = w0.shape[1], w1.shape[1]
+        zt = z0[t]
+        for j in range(width0):
+            zt[j] = wb[0][t][j]
+        for i in range(f_dim):
+            p = phi[i]
+            for j in range(width0):
+                zt[j] += p * w0[i, j]
+        for k in range(a_dim):
+            p = nom[k]
+            for j in range(width0):
+                zt[j] += p * w0[f_dim + k, j]
+        lt = lhs[t]
+        lt[:, :] = 0.0
+        n = 0
+        for j in range(width0):
+            s2 = 0.0
+            for k in range(a_dim):
+                s2 += float(w0[f_dim + k, j]) ** 2
+            spread = math.sqrt(s2) * reach
+            z = float(zt[j])
+            tol = 1e-4 * (abs(z) + spread) + 1e-6  # float32 rounding of z(a) stays inside
+            if z - spread > tol:  # active everywhere in the ball: affine in a
+                lt[0, j] = zt[j]
+                for k in range(a_dim):
+                    lt[1 + k, j] = w0[f_dim + k, j]
+            elif z + spread >= -tol:  # a boundary unit
+                zb[t, n] = zt[j]
+                for k in range(a_dim):
+                    w0b[t, k, n] = w0[f_dim + k, j]
+                row = wcat[t, n]
+                for jj in range(width1):
+                    row[jj] = w1[j, jj]
+                n += 1
+        np.dot(lt, w1, tmp[t])  # the affine units at a_nom and their action weights
+        for jj in range(width1):
+            u[t, jj] = wb[1][t][jj] + tmp[t, 0, jj]
+        for k in range(a_dim):
+            row = wcat[t, n + k]
+            for jj in range(width1):
+                row[jj] = tmp[t, 1 + k, jj]
+        nb[t] = n
+
+
+@njit(cache=True, nogil=True)
+def _forward_split(pts: Any, n: int, nom: Any, wt: Any, wb: Any, st: Any,  # pragma: no cover
+                   xflat: Any, acts: Any) -> None:
+    """Both members on the first ``n`` actions ``pts`` of the state :func:`_prepare_state`
+    split; layer 1's output in ``acts[1][t][:n]``, the network's in ``acts[-1][t][:n]``,
+    and layer 1's inputs ``[h_B, d]`` in ``xflat[t]`` as (n, nb[t] + A)."""
+    _, zb, w0b, wcat, u, _, _, nb = st
+    top = len(wt) - 1
+    a_dim = pts.shape[1]
+    for t in range(2):
+        m = nb[t]
+        cols = m + a_dim
+        x = xflat[t][: n * cols].reshape(n, cols)
+        for i in range(n):
+            xi = x[i]
+            for q in range(m):
+                xi[q] = zb[t, q]
+            for k in range(a_dim):
+                d = pts[i, k] - nom[k]
+                xi[m + k] = d
+                for q in range(m):
+                    xi[q] += d * w0b[t, k, q]
+            for q in range(m):
+                if xi[q] < 0.0:
+                    xi[q] = 0.0
+        z = acts[1][t][:n]
+        np.dot(x, wcat[t][:cols], z)
+        width1 = z.shape[1]
+        for i in range(n):
+            zi = z[i]
+            for jj in range(width1):
+                val = zi[jj] + u[t, jj]
+                zi[jj] = val if (top == 1 or val > 0.0) else np.float32(0.0)
+        h2 = z
+        for l in range(2, top + 1):
+            z = acts[l][t][:n]
+            np.dot(h2, wt[l][t], z)
+            b = wb[l][t]
+            width = z.shape[1]
+            for i in range(n):
+                for j in range(width):
+                    val = z[i, j] + b[j]
+                    z[i, j] = val if (l == top or val > 0.0) else np.float32(0.0)
+            h2 = z
+
+
+@njit(cache=True, nogil=True)
+def soft_correct_rows(phi: Any, nom: Any, hard_nom: Any, cand: Any, wt: Any, wb: Any,  # pragma: no cover  # noqa: E501
+                      w: Any, st: Any, hflat: Any, gflat: Any, acts: Any, grads: Any,
+                      seed: Any, ga: Any,
                       pts: Any, a_soft: Any, h_soft: Any, s_soft: Any, d_soft: Any,
                       score_soft: float, score_dist: float, m: int, steps: int,
                       hinge_ratio: float, two_h: float, lam_s: float, two_a: float,
@@ -102,60 +212,78 @@ def soft_correct_rows(phi: Any, nom: Any, hard_nom: Any, cand: Any, wta: Any, wa
     drawn in the trust region. Per state: score the K candidates (Eq. 4.18); take the m
     best, those with Q̂_H below Q̂_H(a_nom) first, each group by ascending score (stable);
     run ``steps`` projected normalised gradient steps on Eq. 4.20 (Eq. 4.19, Π = ball then
-    box); pick the lowest Q̂_H, ties by score. Work buffers: ``x`` (≥ K, F + A + 1) with 1 in
-    the last column, ``acts[l]`` (2, ≥ K, width_l), ``grads[l]`` (2, ≥ m, width_l) for the
-    hidden layers, ``seed`` (2, ≥ m, 2), ``ga`` (2, ≥ m, A), ``pts`` (≥ m, A).
+    box); pick the lowest Q̂_H, ties by score. Weights are the plain twin arrays per layer
+    (at least one hidden layer): ``wt[l]`` (2, in, out), ``wb[l]`` (2, out), ``w[l]``
+    (2, out, in). Work buffers: ``st`` (see :func:`_prepare_state`), ``hflat`` and
+    ``gflat`` (2, ≥ K · (width_0 + A)), ``acts[l]`` (2, ≥ K, width_l), ``grads[l]``
+    (2, ≥ m, width_l) for the hidden layers, ``seed`` (2, ≥ m, 2), ``ga`` (2, ≥ m, A),
+    ``pts`` (≥ K, A).
+
+    Every candidate and every refined point lies in the trust ball around a_nom, so the
+    layer-0 units whose pre-activation keeps its sign over the ball are affine or zero
+    there (:func:`_prepare_state`); layer 1 is then one product over the remaining
+    boundary units and the action offset only, the same function re-associated (it agrees
+    with the plain forward pass to float32 rounding). With the arms' small trust radii
+    nearly every unit is affine, and layer 1 costs almost nothing.
+
+    Shortcuts: φ's part of layer 0 is computed once per state; a member whose backward
+    seeds are all zero (no hinge excess and λ_S = 0, or the other member holds both the
+    max logit and the min soft value) skips its backward pass; and when every gradient is
+    zero (all m points below the hinge, λ_S = 0 and λ_a = 0) the descent stops, since a
+    zero step leaves each point where it is (the reference path still re-projects it,
+    which can move it by one float32 rounding).
     """
     n_rows, k, a_dim = cand.shape
-    f_dim = phi.shape[1]
-    top = len(wta) - 1
+    top = len(wt) - 1
+    nb = st[7]
+    w0b = st[2]
+    wcat = st[3]
     score = np.empty(k, dtype=np.float32)
     dropped = np.empty(k, dtype=np.bool_)
     order = np.empty(m, dtype=np.int64)
     taken = np.empty(k, dtype=np.bool_)
+    live = np.empty(2, dtype=np.bool_)
     for r in range(n_rows):
         hb = hard_nom[r]
         hb32 = np.float32(hb)
+        nom_r = nom[r]
+        _prepare_state(phi[r], nom_r, radius, wt, wb, st)
         # Eq. 4.18: score every candidate
-        for c in range(k):
-            for i in range(f_dim):
-                x[c, i] = phi[r, i]
+        for q in range(k):
             for i in range(a_dim):
-                x[c, f_dim + i] = cand[r, c, i]
-        _forward(x, k, wta, acts)
-        for c in range(k):
-            hard, soft, _, _, _ = _values(acts, c)
+                pts[q, i] = cand[r, q, i]
+        _forward_split(pts, k, nom_r, wt, wb, st, hflat, acts)
+        for q in range(k):
+            hard, soft, _, _, _ = _values(acts, q)
             d2 = np.float32(0.0)
             for i in range(a_dim):
-                diff = cand[r, c, i] - nom[r, i]
+                diff = cand[r, q, i] - nom[r, i]
                 d2 += diff * diff
-            score[c] = (np.float32(soft * np.float32(score_soft)) + hard) + d2 * np.float32(
+            score[q] = (np.float32(soft * np.float32(score_soft)) + hard) + d2 * np.float32(
                 score_dist)
-            dropped[c] = not (hard < hb32)
+            dropped[q] = not (hard < hb32)
         # the m best: kept first, then by score, then by index (a stable sort's order)
         taken[:] = False
         for s in range(m):
             best = -1
-            for c in range(k):
-                if taken[c]:
+            for q in range(k):
+                if taken[q]:
                     continue
-                if best < 0 or (dropped[c] < dropped[best]) or (
-                        dropped[c] == dropped[best] and score[c] < score[best]):
-                    best = c
+                if best < 0 or (dropped[q] < dropped[best]) or (
+                        dropped[q] == dropped[best] and score[q] < score[best]):
+                    best = q
             taken[best] = True
             order[s] = best
         for s in range(m):
             for i in range(a_dim):
                 pts[s, i] = cand[r, order[s], i]
-            for i in range(f_dim):
-                x[s, i] = phi[r, i]
         hinge = np.float32(hinge_ratio * hb)
         # Eq. 4.19: projected normalised gradient descent on Eq. 4.20
+        fresh = False  # acts hold the current points' values
         for _ in range(steps):
-            for s in range(m):
-                for i in range(a_dim):
-                    x[s, f_dim + i] = pts[s, i]
-            _forward(x, m, wta, acts)
+            _forward_split(pts, m, nom_r, wt, wb, st, hflat, acts)
+            fresh = True
+            live[:] = False
             for s in range(m):
                 hard, _, dsoft, hm, sm = _values(acts, s)
                 excess = hard - hinge
@@ -164,18 +292,43 @@ def soft_correct_rows(phi: Any, nom: Any, hard_nom: Any, cand: Any, wta: Any, wa
                 for t in range(2):
                     seed[t, s, 0] = dh if t == hm else np.float32(0.0)
                     seed[t, s, 1] = ds if t == sm else np.float32(0.0)
+                    if seed[t, s, 0] != 0.0 or seed[t, s, 1] != 0.0:
+                        live[t] = True
+            if not live[0] and not live[1] and two_a == 0.0:
+                break  # every gradient is 0: the points stay put for the remaining steps
+            fresh = False
             for t in range(2):
+                gat = ga[t]
+                if not live[t]:
+                    for s in range(m):
+                        for i in range(a_dim):
+                            gat[s, i] = np.float32(0.0)
+                    continue
                 g = seed[t][:m]
-                for l in range(top, 0, -1):
+                for l in range(top, 1, -1):  # down to layer 1's (masked) output
                     gh = grads[l - 1][t][:m]
-                    np.dot(g, wa[l][t], gh)
+                    np.dot(g, w[l][t], gh)
                     act = acts[l - 1][t]
                     for s in range(m):
                         for j in range(gh.shape[1]):
                             if act[s, j] <= 0.0:
                                 gh[s, j] = 0.0
                     g = gh
-                np.dot(g, w0a[t], ga[t][:m])
+                # layer 1 to the action: d directly, the boundary units through their
+                # ReLU and layer-0 action weights
+                nbt = nb[t]
+                cols = nbt + a_dim
+                gx = gflat[t][: m * cols].reshape(m, cols)
+                np.dot(g, wcat[t][:cols].T, gx)
+                x = hflat[t][: m * cols].reshape(m, cols)
+                for s in range(m):
+                    for i in range(a_dim):
+                        gat[s, i] = gx[s, nbt + i]
+                    for q in range(nbt):
+                        if x[s, q] > 0.0:
+                            gq = gx[s, q]
+                            for i in range(a_dim):
+                                gat[s, i] += gq * w0b[t, i, q]
             for s in range(m):
                 norm2 = np.float32(0.0)
                 for i in range(a_dim):
@@ -194,10 +347,8 @@ def soft_correct_rows(phi: Any, nom: Any, hard_nom: Any, cand: Any, wta: Any, wa
                     v = nom[r, i] + (pts[s, i] - nom[r, i]) * factor
                     pts[s, i] = min(max(v, low[i]), high[i])
         # the final pick: lowest Q̂_H, ties broken by the score (then the lower index)
-        for s in range(m):
-            for i in range(a_dim):
-                x[s, f_dim + i] = pts[s, i]
-        _forward(x, m, wta, acts)
+        if not fresh:
+            _forward_split(pts, m, nom_r, wt, wb, st, hflat, acts)
         best = -1
         best_h = 0.0
         best_score = 0.0

@@ -134,6 +134,10 @@ class NumpyTwinCritic:
         self._wa = [np.zeros((2, o + (l < last), i + 1), dtype=_F32)
                     for l, (o, i) in enumerate(shapes)]
         self._w0a = np.empty((2, shapes[0][0] + (last > 0), self.action_dim), dtype=_F32)
+        # The compiled soft correction fuses the bias into its loops instead, on plain
+        # 256-wide products (kernels.soft_correct_rows): biases as (2, out) per layer.
+        self._bp = [np.empty((2, o), dtype=_F32) for o, _ in shapes]
+        self._soft_bufs: tuple[Any, ...] | None = None
         self._load(weights, biases)
         self._widths = [o + (l < last) for l, (o, _) in enumerate(shapes)]
         self._soft_rows = np.empty((0, self.action_dim), dtype=_F32)
@@ -199,6 +203,7 @@ class NumpyTwinCritic:
             np.copyto(self._w[l], w, casting="unsafe")
             np.copyto(self._wt[l], np.swapaxes(np.asarray(w), 1, 2), casting="unsafe")
             np.copyto(self._b[l][:, 0, :], b, casting="unsafe")
+            np.copyto(self._bp[l], b, casting="unsafe")
             o, i = self._w[l].shape[1:]
             aug = self._wta[l]
             aug[:, :i, :o] = self._wt[l]
@@ -211,6 +216,7 @@ class NumpyTwinCritic:
         np.copyto(self._w0a, self._wa[0][:, :, f : f + self.action_dim])
         self._wta_t = tuple(self._wta)
         self._wa_t = tuple(self._wa)
+        self._plain = (tuple(self._wt), tuple(self._bp), tuple(self._w))
 
     def _alloc(self, capacity: int) -> None:
         d = self.feature_dim + self.action_dim + 1  # [phi, a, 1]
@@ -347,13 +353,14 @@ class NumpyTwinCritic:
         """
         r, k, _ = candidates.shape
         m = min(config.refine, k)
-        v = self._view(k)
+        st, hflat, gflat, acts, grads, seed, ga, pts = self._soft_work(k)
         out = self._soft_out(r)
+        wt, wb, w = self._plain
         soft_correct_rows(
             np.ascontiguousarray(phi, dtype=_F32), np.ascontiguousarray(nominal, dtype=_F32),
             np.ascontiguousarray(hard_nominal, dtype=np.float64), candidates,
-            self._wta_t, self._wa_t, self._w0a, v.x, v.acts_t, v.grads_t, v.seed,
-            v.ga, v.center[:m], out[0], out[1], out[2], out[3],
+            wt, wb, w, st, hflat, gflat, acts, grads, seed, ga, pts,
+            out[0], out[1], out[2], out[3],
             float(config.score_soft_weight), float(config.score_distance_weight), m,
             int(config.projection_steps), float(config.hinge_ratio),
             2.0 * config.hard_loss_weight, float(config.soft_loss_weight),
@@ -361,6 +368,27 @@ class NumpyTwinCritic:
             np.ascontiguousarray(low, dtype=_F32), np.ascontiguousarray(high, dtype=_F32),
         )
         return out
+
+    def _soft_work(self, k: int) -> tuple[Any, ...]:
+        """Work buffers of :func:`soft_correct_rows` for K candidates (grown, never shrunk)."""
+        bufs = self._soft_bufs
+        if bufs is None or bufs[-1].shape[0] < k:
+            if len(self.shapes) < 2:
+                raise InvalidInputError("soft correction needs a critic with at least one "
+                                        "hidden layer")
+            widths = [o for o, _ in self.shapes]
+            a, w0, w1 = self.action_dim, widths[0], widths[1]
+
+            def f32(*shape: int) -> np.ndarray:
+                return np.zeros(shape, dtype=_F32)
+
+            state = (f32(2, w0), f32(2, w0), f32(2, a, w0), f32(2, w0 + a, w1), f32(2, w1),
+                     f32(2, 1 + a, w0), f32(2, 1 + a, w1), np.zeros(2, dtype=np.int64))
+            bufs = (state, f32(2, k * (w0 + a)), f32(2, k * (w0 + a)),
+                    tuple(f32(2, k, o) for o in widths), tuple(f32(2, k, o) for o in widths[:-1]),
+                    f32(2, k, 2), f32(2, k, a), f32(k, a))
+            self._soft_bufs = bufs
+        return bufs
 
     def _soft_out(self, r: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         if r > self._soft_rows.shape[0]:

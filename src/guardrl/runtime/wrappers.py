@@ -21,6 +21,7 @@ import numpy as np
 from gymnasium.error import ResetNeeded
 
 from guardrl.errors import InvalidInputError, SpecMismatchError
+from guardrl.runtime.audit import DecisionLog
 from guardrl.runtime.bundle import FeatureSpec
 from guardrl.runtime.guard import Guardrail
 from guardrl.runtime.records import Decision, Tier
@@ -75,6 +76,14 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
     reproducible, so ``record_latency=False`` leaves it out where ``info`` must be
     deterministic (gymnasium's ``check_env`` compares two seeded steps' ``info``).
 
+    ``log`` (a directory path, or a :class:`~guardrl.runtime.audit.DecisionLog`) appends
+    every step's decision to an audit log (:mod:`guardrl.runtime.audit`), with ``env_index``
+    as its env index, the episode (counted from 0 at the first ``reset``) and the step in the
+    episode; :meth:`close` writes the pending rows (and closes a log this wrapper opened
+    from a path). A path that already holds a log is refused (pass
+    ``DecisionLog(path, append=True)`` to continue one). Read it back with
+    ``guardrl inspect LOG``.
+
     ``reset(seed=s)`` also releases the Recovery lock and reseeds the guard's candidate
     generator from :func:`episode_guard_seed`, so a seeded episode replays exactly;
     ``reset()`` without a seed only releases the lock.
@@ -120,11 +129,14 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
         guard: Guardrail | str | os.PathLike[str],
         task: Task | str,
         record_latency: bool = True,
+        log: str | os.PathLike[str] | DecisionLog | None = None,
+        env_index: int = 0,
     ) -> None:
         # env.spec records these, so gymnasium can rebuild the wrapper (it then shares a
         # guard object passed here; pass a bundle path for an independent guard)
         gym.utils.RecordConstructorArgs.__init__(self, guard=guard, task=task,
-                                                 record_latency=record_latency)
+                                                 record_latency=record_latency, log=log,
+                                                 env_index=env_index)
         gym.ActionWrapper.__init__(self, env)
         if isinstance(guard, str | os.PathLike):
             from guardrl.runtime.bundle import load
@@ -174,6 +186,17 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
         self.last_decision: Decision | None = None
         """The :class:`~guardrl.runtime.records.Decision` of the last step (None before the
         first)."""
+        if isinstance(env_index, bool) or not isinstance(env_index, int | np.integer):
+            raise TypeError(f"GuardedEnv: expected an integer env_index, got {env_index!r}")
+        self.env_index = int(env_index)
+        """The env index written to the audit log."""
+        self._owns_log = log is not None and not isinstance(log, DecisionLog)
+        self.log: DecisionLog | None = (
+            log if isinstance(log, DecisionLog) or log is None else DecisionLog(log))
+        """The audit log every step appends to (None without ``log``)."""
+        self._episode = -1
+        self._step = 0
+        self._clearance = self._approach = math.nan
 
     # -- gymnasium API -----------------------------------------------------------------
     def reset(
@@ -186,6 +209,8 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
             self.guard.reseed(episode_guard_seed(self.guard.config.seed, seed))
         self.last_decision = None
         self._started = True
+        self._episode += 1
+        self._step = 0
         self._observe(obs, None)
         return obs, info
 
@@ -198,11 +223,28 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
     ) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         """Decide, execute the guard's action, report the decision in ``info["guardrail"]``."""
         executed, decision, report = self._decide(action)
+        if self.log is not None:
+            self.log.append(decision, episode=self._episode, step=self._step,
+                            nominal=report["nominal_action"], executed=executed,
+                            clearance=self._clearance, approach=self._approach,
+                            env=self.env_index)
+        self._step += 1
         obs, reward, terminated, truncated, info = self.env.step(executed)
         info = dict(info)
         info["guardrail"] = report
         self._observe(obs, executed)
         return obs, reward, terminated, truncated, info
+
+    def close(self) -> None:
+        """Close the env; write the audit log's pending rows (close a log opened here)."""
+        try:
+            if self.log is not None:
+                if self._owns_log:
+                    self.log.close()
+                elif not self.log.closed:
+                    self.log.flush()
+        finally:
+            super().close()
 
     # -- internals ---------------------------------------------------------------------
     def _observe(self, obs: Any, executed: np.ndarray | None) -> None:
@@ -234,6 +276,7 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
             executed, decision, clearance, approach = guarded_step(self.task, self.guard,
                                                                    geometry, nominal)
         self.last_decision = decision
+        self._clearance, self._approach = float(clearance), float(approach)
         executed = np.asarray(executed, dtype=self._dtype)
         try:
             nominal_arr = np.array(nominal, dtype=self._dtype)
