@@ -236,6 +236,9 @@ def cold_start(bundle: str | os.PathLike[str], states: RecordedStates,
 
 def _cold_start_child(bundle: str, npz: str, path: str) -> dict[str, Any]:
     """One cold-start measurement (runs in its own process; see :func:`cold_start`)."""
+    with np.load(npz) as data:  # the inputs first: the clock runs from load to decisions
+        phi, nom = data["features"], data["nominal"]
+        clr, app = data["clearance"], data["approach"]
     t0 = time.perf_counter()
     from guardrl.runtime.bundle import load
 
@@ -244,9 +247,6 @@ def _cold_start_child(bundle: str, npz: str, path: str) -> dict[str, Any]:
     t2 = time.perf_counter()
     if path != "deployed":
         guard.config = forced_config(guard.config, path)
-    with np.load(npz) as data:
-        phi, nom = data["features"], data["nominal"]
-        clr, app = data["clearance"], data["approach"]
     seconds = []
     tiers: dict[str, int] = {}
     first = ""
