@@ -43,7 +43,7 @@ from guardrl.runtime.config import PATHS, forced_config
 from guardrl.runtime.guard import Guardrail
 from guardrl.runtime.records import RecoveryLock, Tier
 
-__all__ = ["RecordedStates", "action_agreement", "cold_start", "forced_config",
+__all__ = ["RecordedStates", "action_agreement", "boundary_units", "cold_start", "forced_config",
            "record_states", "summarize_us", "time_path", "time_reference", "time_batched",
            "PATHS"]
 
@@ -170,6 +170,22 @@ def action_agreement(fast: np.ndarray, reference: np.ndarray,
     return {"max_action_difference": float(diff.max()),
             "median_action_difference": float(np.median(diff)),
             "tolerance": tolerance, "beyond_tolerance": int(np.sum(diff > tolerance))}
+
+
+def boundary_units(guard: Guardrail, states: RecordedStates, limit: int) -> dict[str, Any]:
+    """How many layer-0 units per twin member the soft correction had to treat as boundary
+    units (:attr:`NumpyTwinCritic.boundary_units`) on the first ``limit`` states, with
+    ``guard`` forced to correct every state; the rest were affine or zero over the ball."""
+    counts = []
+    for i in range(min(limit, len(states))):
+        guard.reset()
+        guard.decide(states.features[i], states.nominal[i], float(states.clearance[i]),
+                     float(states.approach[i]))
+        counts.append(guard.critic.boundary_units)
+    arr = np.asarray(counts, dtype=np.float64).reshape(-1, 2)
+    return {"states": int(arr.shape[0]), "units": int(guard.critic.shapes[0][0]),
+            "mean": float(arr.mean()) if arr.size else None,
+            "max": int(arr.max()) if arr.size else None}
 
 
 def time_batched(guard: Guardrail, states: RecordedStates, n_envs: int,

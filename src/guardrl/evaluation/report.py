@@ -94,7 +94,11 @@ def latency_tables(result: dict[str, Any]) -> str:
         f"Fast vs reference on {ref['states']} soft corrections: {ref['speedup_median']:.1f}x "
         f"faster (median), largest action difference {ref['max_action_difference']:.2g}"
         + (f"; {ref['beyond_tolerance']} of them differ by more than {ref['tolerance']:g}."
-           if "beyond_tolerance" in ref else "."), "",
+           if "beyond_tolerance" in ref else "."),
+        *([f"Boundary units of layer 0 (ReLU evaluated per action) on those states: "
+           f"{result['boundary_units']['mean']:.1f} of {result['boundary_units']['units']} "
+           f"per twin member on average, at most {result['boundary_units']['max']}."]
+          if result.get("boundary_units", {}).get("mean") is not None else []), "",
         *batched, "", *_cold_start_lines(result),
         f"Threads: {result.get('threads')}; guard {result.get('guard')}."])
 

@@ -419,6 +419,7 @@ def run_bench_latency(stage: LatencyStage) -> dict[str, Any]:
         ref = ReferenceGuard(sources["critic"], fast.config, low, high,
                              recovery=sources["recovery"], reference=sources["reference"])
         ref_s, ref_actions = latency.time_reference(ref, states, stage.reference_states)
+        boundary = latency.boundary_units(fast, states, stage.reference_states)
         warm = {}
         for flag in (False, True):
             seconds, tiers, _ = latency.time_path(forced("soft", warm_start=flag), states,
@@ -448,6 +449,7 @@ def run_bench_latency(stage: LatencyStage) -> dict[str, Any]:
                       "fast_us": latency.summarize_us(fast_s),
                       "speedup_median": ref_sum["median_us"] / fast_med,
                       **latency.action_agreement(fast_actions, ref_actions)},
+        "boundary_units": boundary,
         "warm_start_soft_us": warm, "batched": batched,
         "cold_start_us": {p: c["first_us"] for p, c in cold.items()},
         "load_seconds": float(np.median([c["load_seconds"] for c in cold.values()]))

@@ -369,6 +369,16 @@ class NumpyTwinCritic:
         )
         return out
 
+    @property
+    def boundary_units(self) -> tuple[int, int]:
+        """Layer-0 units per twin member that needed their ReLU per action in the last
+        state the soft correction refined (the others are affine or zero over its trust
+        ball; see :func:`guardrl.runtime.kernels.soft_correct_rows`); (0, 0) before any."""
+        if self._soft_bufs is None:
+            return (0, 0)
+        nb = self._soft_bufs[0][-1]
+        return (int(nb[0]), int(nb[1]))
+
     def _soft_work(self, k: int) -> tuple[Any, ...]:
         """Work buffers of :func:`soft_correct_rows` for K candidates (grown, never shrunk)."""
         bufs = self._soft_bufs
