@@ -30,7 +30,9 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
-OPTIONAL_COLUMNS = (("survival_10", "10-step survival"),)
+OPTIONAL_COLUMNS = (("survival_10", "10-step survival"),
+                    ("recovery_entries", "Recovery entries / ep"),
+                    ("bounce_episodes", "Episodes > 3 entries"))
 """Columns shown only when the results carry them (the perturbation protocol)."""
 
 

@@ -25,6 +25,10 @@ from guardrl.runtime.step import guarded_step
 from guardrl.tasks.base import Geometry, Task
 
 
+BOUNCE_ENTRIES = 3
+"""An episode with more Recovery entries than this counts in ``bounce_episodes``."""
+
+
 @dataclass(frozen=True)
 class EpisodeMetrics:
     """What one evaluation episode measured."""
@@ -37,6 +41,9 @@ class EpisodeMetrics:
     soft_triggers: int = 0
     soft_accepted: int = 0
     recovery_steps: int = 0
+    recovery_entries: int = 0
+    """Recovery locks started (an emergency, Eq. 4.13); more than :data:`BOUNCE_ENTRIES`
+    in one episode is a rescue that keeps repeating."""
 
     @property
     def cf_success(self) -> bool:
@@ -51,7 +58,8 @@ class GuardedPolicy:
     """The guarded policy π_guard: nominal proposal, then the guard's decision.
 
     Counts the interventions of the current episode (``soft_triggers``: steps whose
-    candidate trigger fired, ``soft_accepted``: corrections executed, ``recovery_steps``).
+    candidate trigger fired, ``soft_accepted``: corrections executed, ``recovery_steps``,
+    ``recovery_entries``: Recovery locks started).
     """
 
     def __init__(self, task: Task, env: Any, nominal: Callable[[Any], np.ndarray],
@@ -60,7 +68,8 @@ class GuardedPolicy:
 
         self.task, self.env, self.nominal, self.guard = task, env, nominal, guard
         self._soft, self._rejected, self._recovery = Tier.SOFT, Tier.SOFT_REJECTED, Tier.RECOVERY
-        self.counters = {"soft_triggers": 0, "soft_accepted": 0, "recovery_steps": 0}
+        self.counters = {"soft_triggers": 0, "soft_accepted": 0, "recovery_steps": 0,
+                         "recovery_entries": 0}
         self.last_tier = 0
         self.last_lock_steps = 0
         """``Decision.lock_steps`` of the latest decision (1: it started a Recovery lock)."""
@@ -88,6 +97,7 @@ class GuardedPolicy:
             self.counters["soft_accepted"] += 1
         if tier == self._recovery:
             self.counters["recovery_steps"] += 1
+            self.counters["recovery_entries"] += self.last_lock_steps == 1
         return np.array(action, dtype=np.float32)
 
     def __call__(self, obs: Any) -> np.ndarray:
@@ -172,6 +182,9 @@ def summarize(episodes: Sequence[EpisodeMetrics]) -> dict[str, float]:
         "soft_triggers": mean([e.soft_triggers for e in episodes]),
         "soft_accepted": mean([e.soft_accepted for e in episodes]),
         "recovery_steps": mean([e.recovery_steps for e in episodes]),
+        "recovery_entries": mean([e.recovery_entries for e in episodes]),
+        "recovery_entries_max": float(max(e.recovery_entries for e in episodes)),
+        "bounce_episodes": float(sum(e.recovery_entries > BOUNCE_ENTRIES for e in episodes)),
     }
 
 
