@@ -211,6 +211,17 @@ SUITES: dict[str, list[dict[str, Any]]] = {
         _row("seeker: Full, calibrated", "guardrail", proposer="seeker", calibrated=True),
         _row("seeker: Recovery-only", "recovery_only", proposer="seeker"),
     ],
+    # the hand-over to soft correction after a released lock (GuardConfig.recovery_handover)
+    "handover": [
+        {**_row("Full, as trained", "guardrail"), "deploy": {}},
+        *({**_row(f"Full, hand-over {n}", "guardrail"), "deploy": {"guard": {"recovery_handover": n}}}
+          for n in (5, 10, 20)),
+    ],
+    "handover-calibrated": [  # the same on a preset with calibrate_triggers (PointMaze)
+        {**_row("Full, calibrated", "guardrail", calibrated=True), "deploy": {}},
+        *({**_row(f"Full, calibrated, hand-over {n}", "guardrail", calibrated=True),
+           "deploy": {"guard": {"recovery_handover": n}}} for n in (5, 10, 20)),
+    ],
     # the "settled" Recovery release (GuardConfig.recovery_release) on the same guards
     "release": [
         _row("nominal", "nominal"),
@@ -855,7 +866,8 @@ def cmd_compare(args: argparse.Namespace) -> None:
                                                "hard_frame_ratio", "task_success",
                                                "soft_accepted", "soft_triggers",
                                                "recovery_steps", "mean_steps",
-                                               "min_clearance")},
+                                               "min_clearance", "recovery_entries",
+                                               "recovery_entries_max", "bounce_episodes")},
                "seconds": round(time.time() - t0, 1)}
         rows.append(row)
         emit(json.dumps(row))

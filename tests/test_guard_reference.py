@@ -108,6 +108,20 @@ def test_settled_release_matches_reference_and_shortens_locks(recorded: Any) -> 
     assert 0 < settled_tiers["recovery"] < exit_tiers["recovery"], (exit_tiers, settled_tiers)
 
 
+def test_handover_matches_reference_and_corrects_after_a_lock(recorded: Any) -> None:
+    guard, states, _, _ = recorded
+    # triggers C1-C3 that never fire: only the hand-over can start a soft correction
+    base = dataclasses.replace(guard.config, hard_high=1.0, hard_low=1.0,
+                               uncertainty_threshold=1.0, **TABLE_B3_LOSS)
+    plain = _compare(*_pair(recorded, base), states, 300, reset_each=False)
+    handover = dataclasses.replace(base, recovery_handover=5)
+    handed = _compare(*_pair(recorded, handover), states, 300, reset_each=False)
+    soft = ("soft", "soft_rejected")
+    assert plain.get("recovery", 0) > 0 and not any(t in plain for t in soft), plain
+    # each released lock hands the next (at most 5) approaching steps to the soft tier
+    assert 0 < sum(handed.get(t, 0) for t in soft) <= 5 * plain["recovery"], handed
+
+
 def test_forced_soft_correction_matches_reference(recorded: Any) -> None:
     guard, states, _, _ = recorded
     fast, ref = _pair(recorded, _forced_soft(guard.config))

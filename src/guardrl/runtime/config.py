@@ -53,6 +53,13 @@ class GuardConfig:
     longer approaching (``v_app <= v_thre``) and the emergency test of Eq. 4.13 no longer
     holds for ``a_nom`` (``d_obs >= δ_enter`` or ``Q̂_H^ref(a_nom) < θ_rec``): a lock that
     has stopped the approach hands back before it drives the agent further away."""
+    recovery_handover: int = 0
+    """Hand-over after a Recovery lock (a deviation, ``docs/robustness.md#hand-over``): the
+    first this-many steps after a lock's release that pass the directional gate (the state
+    approaches again) run soft correction as if trigger C1 had fired, so the nominal cannot
+    steer straight back in unopposed; an emergency (Eq. 4.13) still re-enters Recovery, and
+    an episode reset ends the hand-over. 0 (the thesis): off. Needs a per-env state:
+    :meth:`Guardrail.decide` or a :class:`RecoveryLock`."""
     candidates: int = 64
     """Number K of random candidates drawn in the trust region (Eq. 4.18); >= 1."""
     refine: int = 4
@@ -127,6 +134,7 @@ class GuardConfig:
                 f"got {self.recovery_exit}"
             )
         _cfg_int("recovery_max_lock", self.recovery_max_lock, minimum=1)
+        _cfg_int("recovery_handover", self.recovery_handover, minimum=0)
         if not isinstance(self.recovery_release, str) or \
                 self.recovery_release not in _RECOVERY_RELEASE:
             raise ConfigError(

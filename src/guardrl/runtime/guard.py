@@ -260,7 +260,8 @@ class Guardrail:
         t0 = time.perf_counter()
         cfg, rng_state = self.config, self.rng.bit_generator.state
         saved_lock = (self.lock.active.copy(), self.lock.steps.copy(), self.lock.warm.copy(),
-                      None if self.lock.offset is None else self.lock.offset.copy())
+                      None if self.lock.offset is None else self.lock.offset.copy(),
+                      self.lock.handover.copy())
         phi = np.zeros(self.feature_dim, dtype=_F32)
         nom = np.clip((self.action_low + self.action_high) / 2, self.action_low,
                       self.action_high).astype(_F32)
@@ -285,6 +286,7 @@ class Guardrail:
             self.rng.bit_generator.state = rng_state
             self.lock.active[:], self.lock.steps[:], self.lock.warm[:] = saved_lock[:3]
             self.lock.offset = saved_lock[3]
+            self.lock.handover[:] = saved_lock[4]
             self._last_n = 0
         return time.perf_counter() - t0
 
@@ -536,6 +538,7 @@ class Guardrail:
                 sub.active[:] = lock.active[valid]
                 sub.steps[:] = lock.steps[valid]
                 sub.warm[:] = lock.warm[valid]
+                sub.handover[:] = lock.handover[valid]
                 if lock.offset is not None:
                     sub.offset = lock.offset[valid]
             np.copyto(self._phi[:v], phi[valid], casting="unsafe")
@@ -547,6 +550,7 @@ class Guardrail:
                 lock.active[valid] = sub.active
                 lock.steps[valid] = sub.steps
                 lock.warm[valid] = sub.warm
+                lock.handover[valid] = sub.handover
                 if sub.offset is not None:
                     if lock.offset is None:
                         lock.offset = np.zeros((len(lock), a), dtype=_F32)
@@ -630,7 +634,9 @@ class Guardrail:
             lock.warm[:] = False
         recovery_rows: list[int] = []
         rows: list[int] = []
+        handover: set[int] = set()
         locked = lock is not None and bool(lock.active.any())
+        handing = lock is not None and cfg.recovery_handover > 0
         settled = self._settled(n, lock, clr, app) if locked and lock is not None else _NO_ROWS
         for i in range(n):
             # 0. Recovery lock (hysteresis): release on clearance >= exit or max lock length,
@@ -640,6 +646,7 @@ class Guardrail:
                         i in settled:
                     lock.active[i] = False
                     lock.steps[i] = 0
+                    lock.handover[i] = cfg.recovery_handover
                 else:
                     lock.steps[i] += 1
                     tiers[i] = _RECOVERY
@@ -651,6 +658,9 @@ class Guardrail:
                 tiers[i] = _GATED
             else:
                 rows.append(i)
+                if handing and lock is not None and lock.handover[i] > 0:  # after a lock
+                    lock.handover[i] -= 1
+                    handover.add(i)
         soft_rows: list[int] = []
         if rows:
             # 2. Current critic at a_nom (Eqs. 4.6-4.7).
@@ -688,11 +698,12 @@ class Guardrail:
                     if lock is not None:
                         lock.active[i] = True
                         lock.steps[i] = 1
+                        lock.handover[i] = 0
                     recovery_rows.append(i)
                     continue
                 recf[i, _HA] = hb
                 recf[i, _SA] = sb
-                if cfg.soft_correction and (c1 or c2 or c3):
+                if cfg.soft_correction and (c1 or c2 or c3 or i in handover):
                     soft_rows.append(i)
         # 5.-6. Soft correction and acceptance, in chunks.
         for start in range(0, len(soft_rows), _SOFT_CHUNK):

@@ -116,7 +116,7 @@ class RecoveryLock:
     :meth:`reset` for an env when its episode restarts.
     """
 
-    __slots__ = ("active", "steps", "warm", "offset")
+    __slots__ = ("active", "steps", "warm", "offset", "handover")
 
     def __init__(self, n_envs: int) -> None:
         if isinstance(n_envs, bool) or not isinstance(n_envs, int | np.integer) or n_envs < 1:
@@ -128,6 +128,9 @@ class RecoveryLock:
         accepted soft correction, whose offset ``a_soft - a_nom`` is ``offset[i]``."""
         self.offset: np.ndarray | None = None
         """(n_envs, A) float32, allocated by the guard on first use."""
+        self.handover = np.zeros(int(n_envs), dtype=np.int64)
+        """Steps of the hand-over to soft correction left after env ``i``'s last lock
+        (:attr:`GuardConfig.recovery_handover`)."""
 
     def __len__(self) -> int:
         return int(self.active.shape[0])
@@ -138,8 +141,10 @@ class RecoveryLock:
             self.active[:] = False
             self.steps[:] = 0
             self.warm[:] = False
+            self.handover[:] = 0
         else:
             self.active[index] = False
             self.steps[index] = 0
             self.warm[index] = False
+            self.handover[index] = 0
 

@@ -66,6 +66,7 @@ class ReferenceGuard:
         """Release the Recovery lock and forget the warm-start offset (episode start)."""
         self.locked = False
         self.lock_steps = 0
+        self.handover = 0
         self.warm_offset: Tensor | None = None
 
     def _project(self, a: Tensor, center: Tensor) -> Tensor:
@@ -108,6 +109,7 @@ class ReferenceGuard:
                             or self.lock_steps >= cfg.recovery_max_lock
                             or self._settled(phi, a_nom, clearance, approach, cfg)):
             self.locked, self.lock_steps = False, 0
+            self.handover = cfg.recovery_handover
         if self.locked:
             self.lock_steps += 1
             record.tier, record.lock_steps = Tier.RECOVERY, self.lock_steps
@@ -116,6 +118,9 @@ class ReferenceGuard:
         if approach <= cfg.approach_threshold:
             record.tier = Tier.GATED
             return a_nom, record
+        # the hand-over after a lock (GuardConfig.recovery_handover) counts approaching steps
+        handing = self.handover > 0
+        self.handover = max(self.handover - 1, 0)
         # 2. The current critic at a_nom (Eqs. 4.6-4.7).
         hard, soft, dis = (float(v[0]) for v in _values(self.critic, phi, a_nom[None]))
         record.hard_risk_before, record.soft_cost_before, record.disagreement = hard, soft, dis
@@ -128,12 +133,12 @@ class ReferenceGuard:
             ref = hard if self.reference is self.critic else float(
                 _values(self.reference, phi, a_nom[None])[0][0])
             if ref >= cfg.recovery_threshold:
-                self.locked, self.lock_steps = True, 1
+                self.locked, self.lock_steps, self.handover = True, 1, 0
                 record.tier, record.lock_steps = Tier.RECOVERY, 1
                 return self._recovery_action(phi, a_nom), record
         record.hard_risk_after, record.soft_cost_after = hard, soft
         # 4. No trigger: the nominal action.
-        if not (cfg.soft_correction and any(triggers)):
+        if not (cfg.soft_correction and (any(triggers) or handing)):
             return a_nom, record
         # 5. Soft correction: candidates (Eq. 4.18), refinement (Eqs. 4.19-4.20).
         a_soft, h_soft, s_soft = self._soft_correction(phi, a_nom, hard, warm)
