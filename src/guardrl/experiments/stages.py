@@ -164,8 +164,16 @@ EXIT_RELEASE = "_exit_release"
 """Suffix of a results row that deploys a variant with the thesis's Recovery release
 (``recovery_release="exit"``): the ablation row of the ``"settled"`` release."""
 
+HANDOVER = "_handover"
+"""Row suffix: deploy with :attr:`GuardConfig.recovery_handover` = :data:`HANDOVER_STEPS`."""
+HANDOVER_STEPS = 20
+"""Hand-over length of the ``_handover`` rows: on Panda's selection pool (300 episodes, 3
+guards) 5 / 10 / 20 steps gave 5 / 5 / 4 episodes with more than 3 Recovery entries,
+against 12 without (``scripts/tier_funnel.py compare ... --suite handover``)."""
+
 ROW_DEPLOYS: dict[str, dict[str, dict[str, Any]]] = {
     EXIT_RELEASE: {"guard": {"recovery_release": "exit"}},
+    HANDOVER: {"guard": {"recovery_handover": HANDOVER_STEPS}},
 }
 """Row-name suffixes that deploy a trained guard with config overrides (one ablation each)."""
 
