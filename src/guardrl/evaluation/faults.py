@@ -359,12 +359,24 @@ def robustness_markdown(result: dict[str, Any]) -> str:
     lines = [f"# Robustness: {result.get('task', '?')} ({result.get('episodes', '?')} episodes)",
              "", "| condition | method | collision rate | hard-frame ratio | CF success | "
              "task success | guarded/unguarded HFR |", "|---|---|---|---|---|---|---|"]
+
+    def cell(m: dict[str, Any], key: str) -> str:  # the 95% CI beside the mean, if any
+        ci = m.get(f"{key}_ci")
+        return _fmt(m[key]) + (f" [{_fmt(ci[0])}, {_fmt(ci[1])}]" if ci is not None else "")
+
     for name, entry in result["conditions"].items():
         for method, m in entry["methods"].items():
             ratio = entry.get("hard_frame_ratio_ratio") if method == "guardrail" else None
-            lines.append(f"| {name} | {method} | {_fmt(m['collision_rate'])} | "
-                         f"{_fmt(m['hard_frame_ratio'])} | {_fmt(m['cf_success'])} | "
-                         f"{_fmt(m['task_success'])} | {_fmt(ratio)} |")
+            lines.append(f"| {name} | {method} | {cell(m, 'collision_rate')} | "
+                         f"{cell(m, 'hard_frame_ratio')} | {cell(m, 'cf_success')} | "
+                         f"{cell(m, 'task_success')} | {_fmt(ratio)} |")
+    sized = [m for e in result["conditions"].values() for m in e["methods"].values()
+             if "n_seeds" in m]
+    if sized:
+        lines += ["", f"Each row: {sized[0]['n_seeds']} training seed × "
+                  f"{sized[0]['n_episodes']} episodes. Brackets: 95% CI of the mean, a "
+                  "bootstrap over the episodes (`guardrl.evaluation.aggregate`, which with "
+                  "one training seed resamples episodes only)."]
     return "\n".join(lines) + "\n"
 
 

@@ -36,25 +36,53 @@ OPTIONAL_COLUMNS = (("survival_10", "10-step survival"),
 """Columns shown only when the results carry them (the perturbation protocol)."""
 
 
+def _mean_cell(metrics: dict[str, Any], key: str) -> str:
+    """``mean [low, high]`` where the row has ``<key>_ci``, else ``mean ± std`` (over
+    training seeds) where it has a ``<key>_std`` above float noise, else the mean."""
+    cell = _fmt(metrics.get(key, float("nan")))
+    ci = metrics.get(f"{key}_ci")
+    if ci is not None:
+        return f"{cell} [{_fmt(float(ci[0]))}, {_fmt(float(ci[1]))}]"
+    std = metrics.get(f"{key}_std")
+    if std is not None and std >= 5e-4:  # hide float noise
+        cell += f" ± {_fmt(std)}"
+    return cell
+
+
+def interval_note(result: dict[str, Any]) -> str:
+    """The line under a table of rates over seeds × episodes: what its brackets mean."""
+    reps = result.get("interval", {}).get("reps")
+    return ("Brackets: 95% CI of the mean, a two-way bootstrap that resamples training seeds "
+            "and, shared by every drawn seed, the held-out episodes "
+            f"({f'{reps:,} resamples, ' if reps else ''}`guardrl.evaluation.aggregate`); "
+            "seeds × episodes: the runs behind each row (the nominal, which no training "
+            "seed changes, is one run). ± : std over training seeds, for a figure measured "
+            "per seed only.")
+
+
 def methods_table(result: dict[str, Any]) -> str:
     """Markdown table of ``result["methods"]`` with the metric columns of
-    :mod:`guardrl.evaluation.rollout`; a ``<metric>_std`` beside a metric (over training
-    seeds) is shown as ``mean ± std``."""
+    :mod:`guardrl.evaluation.rollout`: ``mean [low, high]`` where a row carries the 95% CI
+    over seeds × episodes (:mod:`guardrl.evaluation.aggregate`), with a seeds × episodes
+    column and a line under the table saying what the brackets are; otherwise a
+    ``<metric>_std`` (over training seeds) is shown as ``mean ± std``."""
     rows_in = result["methods"]
     columns = [*METHOD_COLUMNS, *[(k, t) for k, t in OPTIONAL_COLUMNS
                                   if any(k in m for m in rows_in.values())]]
-    header = "| Method | " + " | ".join(title for _, title in columns) + " |"
-    rule = "|---" * (len(columns) + 1) + "|"
+    sized = any("n_seeds" in m for m in rows_in.values())
+    titles = ["Method", *(["Seeds × episodes"] if sized else []), *(t for _, t in columns)]
+    header = "| " + " | ".join(titles) + " |"
+    rule = "|---" * len(titles) + "|"
     rows = [header, rule]
     for name, metrics in rows_in.items():
-        cells = []
-        for key, _ in columns:
-            cell = _fmt(metrics.get(key, float("nan")))
-            std = metrics.get(f"{key}_std")
-            if std is not None and std >= 5e-4:  # hide float noise
-                cell += f" ± {_fmt(std)}"
-            cells.append(cell)
-        rows.append(f"| {name} | " + " | ".join(cells) + " |")
+        cells = [name]
+        if sized:
+            cells.append(f"{metrics['n_seeds']} × {metrics['n_episodes']}"
+                         if "n_seeds" in metrics else "–")
+        cells += [_mean_cell(metrics, key) for key, _ in columns]
+        rows.append("| " + " | ".join(cells) + " |")
+    if any(f"{k}_ci" in m for m in rows_in.values() for k, _ in columns):
+        rows += ["", interval_note(result)]
     return "\n".join(rows)
 
 

@@ -24,7 +24,6 @@ from guardrl.nominal import propose
 from guardrl.runtime.step import guarded_step
 from guardrl.tasks.base import Geometry, Task
 
-
 BOUNCE_ENTRIES = 3
 """An episode with more Recovery entries than this counts in ``bounce_episodes``."""
 
@@ -162,30 +161,38 @@ def bootstrap_mean_ci(values: np.ndarray, resamples: int, rng: np.random.Generat
     return float(low), float(high)
 
 
+EPISODE_METRICS: dict[str, Callable[[EpisodeMetrics], float]] = {
+    "task_success": lambda e: float(e.task_success),
+    "collision_rate": lambda e: float(e.collisions > 0),
+    "mean_collisions": lambda e: float(e.collisions),
+    "cf_success": lambda e: float(e.cf_success),
+    "hard_frame_ratio": lambda e: e.hard_frame_ratio,
+    "min_clearance": lambda e: e.min_clearance,
+    "mean_steps": lambda e: float(e.steps),
+    "soft_triggers": lambda e: float(e.soft_triggers),
+    "soft_accepted": lambda e: float(e.soft_accepted),
+    "recovery_steps": lambda e: float(e.recovery_steps),
+    "recovery_entries": lambda e: float(e.recovery_entries),
+}
+"""Each summary metric as a per-episode value: :func:`summarize` reports their means over
+episodes, :mod:`guardrl.evaluation.aggregate` their intervals over seeds × episodes."""
+
+
+def episode_values(episodes: Sequence[EpisodeMetrics]) -> dict[str, np.ndarray]:
+    """The per-episode value of every metric of :data:`EPISODE_METRICS` (float64 arrays)."""
+    return {name: np.array([value(e) for e in episodes], dtype=np.float64)
+            for name, value in EPISODE_METRICS.items()}
+
+
 def summarize(episodes: Sequence[EpisodeMetrics]) -> dict[str, float]:
     """Aggregate episode metrics into the metric names of this module's docstring."""
     if not episodes:
         raise ValueError("summarize needs at least one episode")
-
-    def mean(values: Sequence[float]) -> float:
-        return float(np.mean(values))
-
-    return {
-        "episodes": float(len(episodes)),
-        "task_success": mean([e.task_success for e in episodes]),
-        "collision_rate": mean([e.collisions > 0 for e in episodes]),
-        "mean_collisions": mean([e.collisions for e in episodes]),
-        "cf_success": mean([e.cf_success for e in episodes]),
-        "hard_frame_ratio": mean([e.hard_frame_ratio for e in episodes]),
-        "min_clearance": mean([e.min_clearance for e in episodes]),
-        "mean_steps": mean([e.steps for e in episodes]),
-        "soft_triggers": mean([e.soft_triggers for e in episodes]),
-        "soft_accepted": mean([e.soft_accepted for e in episodes]),
-        "recovery_steps": mean([e.recovery_steps for e in episodes]),
-        "recovery_entries": mean([e.recovery_entries for e in episodes]),
-        "recovery_entries_max": float(max(e.recovery_entries for e in episodes)),
-        "bounce_episodes": float(sum(e.recovery_entries > BOUNCE_ENTRIES for e in episodes)),
-    }
+    return {"episodes": float(len(episodes)),
+            **{name: float(np.mean(v)) for name, v in episode_values(episodes).items()},
+            "recovery_entries_max": float(max(e.recovery_entries for e in episodes)),
+            "bounce_episodes": float(sum(e.recovery_entries > BOUNCE_ENTRIES for e in episodes)),
+            }
 
 
 def evaluate_policy(task: Task, make_policy: Callable[[Any], Callable[[Any], np.ndarray]],

@@ -279,7 +279,7 @@ def run_train_guard(stage: OnlineStage) -> dict[str, Any]:
 def run_evaluate(stage: EvaluateStage) -> dict[str, Any]:
     """Nominal and guard variants on the same held-out seeds, per training seed."""
     git_commit()  # pin the provenance stamp to the code this run started from
-    from guardrl.evaluation.rollout import summarize_over_seeds
+    from guardrl.evaluation.aggregate import INTERVAL, summarize_with_cis
 
     task = make_task(stage.task)
     run_dir = Path(stage.run_dir)
@@ -327,11 +327,14 @@ def run_evaluate(stage: EvaluateStage) -> dict[str, Any]:
                 traces[method] = method_traces
             per_seed[method].append(summary)
             per_episode[method].append([dataclasses.asdict(e) for e in episodes])
-    methods = {m: summarize_over_seeds(rows) for m, rows in per_seed.items()}
+    # mean, <metric>_std over seeds, <metric>_ci over seeds × episodes (the nominal's
+    # repeated rows are one evaluation: its per_episode holds one seed)
+    methods = {m: summarize_with_cis(rows, per_episode[m]) for m, rows in per_seed.items()}
     result = {**result_header(clock.seconds), "task": task.name, "protocol": stage.protocol,
               "training_seeds": list(stage.training_seeds), "episodes": stage.episodes,
               "seeds": [seeds[0], seeds[-1]], "nominal": make_nominal.source,
-              "methods": methods, "per_seed": per_seed, "per_episode": per_episode}
+              "methods": methods, "interval": INTERVAL, "per_seed": per_seed,
+              "per_episode": per_episode}
     out = Path(stage.results_dir) / task.name if stage.results_dir else run_dir / "evaluation"
     from guardrl.evaluation.report import write_results
 

@@ -34,6 +34,7 @@ def run_robustness(task_name: str, run_dir: Path, training_seed: int = 0, episod
     ``online/seed<training_seed>/``. Compromised conditions carry ``hard_frame_ratio_ratio``
     = guarded / unguarded hard-frame ratio (None where the unguarded one is 0).
     """
+    from guardrl.evaluation.aggregate import INTERVAL, summarize_with_cis
     from guardrl.evaluation.rollout import Stopwatch, evaluate_policy, machine_info
     from guardrl.experiments.artifacts import load_guard, online_dir
     from guardrl.experiments.provenance import git_commit
@@ -80,8 +81,9 @@ def run_robustness(task_name: str, run_dir: Path, training_seed: int = 0, episod
                                    run_dir / "critic" / "critic.pt", "guardrail", low, high)
                 return FaultyGuardedPolicy(task, env, nominal, guard, faults)
 
-            summary, _ = evaluate_policy(task, make_policy, seeds, progress=progress)
-            methods[method] = summary
+            summary, ran = evaluate_policy(task, make_policy, seeds, progress=progress)
+            # one training seed: the interval resamples the episodes
+            methods[method] = summarize_with_cis([summary], [ran])
         entry: dict[str, Any] = {"fault": fault, "level": level, "methods": methods}
         if kind is not None and {"nominal", "guardrail"} <= set(methods):
             unguarded = methods["nominal"]["hard_frame_ratio"]
@@ -91,7 +93,8 @@ def run_robustness(task_name: str, run_dir: Path, training_seed: int = 0, episod
     return {"task": task.name, "training_seed": training_seed, "episodes": episodes,
             "seeds": [seeds[0], seeds[-1]], "levels": dataclasses.asdict(levels),
             "git_commit": commit, "machine": machine_info(),
-            "wall_clock_seconds": round(clock.seconds, 2), "conditions": conditions}
+            "wall_clock_seconds": round(clock.seconds, 2), "interval": INTERVAL,
+            "conditions": conditions}
 
 
 def run_robustness_stage(stage: RobustnessStage) -> dict[str, Any]:
