@@ -17,19 +17,20 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/python -m pip install -q --upgrade pip
 	# torch first and pinned, so nothing can pull a CUDA build.
 	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -c constraints.txt -e '.[dev,arm,onnx]'
+	$(BIN)/python -m pip install -q -c constraints.txt -e '.[dev,arm,onnx,cluster]'
 	@touch $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests
 	$(BIN)/mypy
 
+# Two pytest workers (pytest-xdist), one thread each; a test file stays on one worker.
 test: $(STAMP) lint
-	OMP_NUM_THREADS=2 $(BIN)/pytest -q -m "not slow"
+	OMP_NUM_THREADS=1 $(BIN)/pytest -q -m "not slow" -n 2 --dist loadfile
 
 # Every test, the slow end-to-end cases included.
 test-all: $(STAMP) lint
-	OMP_NUM_THREADS=2 $(BIN)/pytest -q
+	OMP_NUM_THREADS=1 $(BIN)/pytest -q -n 2 --dist loadfile
 
 # `pip install .` into a fresh venv (not editable), then `guardrl demo` from elsewhere.
 check-wheel:

@@ -3,6 +3,7 @@ artifacts, resumption after an interruption, frozen nominal, variants as switche
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import replace
 from pathlib import Path
@@ -155,8 +156,14 @@ def test_narrow_wall_and_perturbed_evaluations_run_zero_shot(tiny_guard_run: Pat
         assert "survival_10" in row
 
 
-def test_robustness_stage_writes_results_table_and_figure(tiny_guard_run: Path,
-                                                          tmp_path: Path) -> None:
+def test_robustness_stage_writes_results_table_and_figure(
+        tiny_guard_run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from guardrl.evaluation import faults
+
+    # one level per fault (the full grid is tests/test_robustness.py's and the benchmark's)
+    monkeypatch.setattr(faults, "RobustnessLevels", functools.partial(
+        faults.RobustnessLevels, geometry_noise=(0.03,), observation_delay=(2,),
+        action_noise=(0.3,)))
     stage = replace(presets.robustness_stage("pointmaze-medium"), run_dir=tiny_guard_run,
                     results_dir=tmp_path, episodes=1, progress=False)
     out = robustness.run_robustness_stage(stage)

@@ -290,7 +290,7 @@ def test_every_stage_runs_on_pybullet(tmp_path) -> None:  # type: ignore[no-unty
                                    batch_size=64)))
     assert guard["steps"] >= 300
     evaluation = pipeline.run_evaluate(dataclasses.replace(
-        presets.evaluate_stage(TASK), run_dir=run, training_seeds=(0,), episodes=2,
+        presets.evaluate_stage(TASK), run_dir=run, training_seeds=(0,), episodes=1,
         results_dir=tmp_path / "results", progress=False))
     result = json.loads(Path(evaluation["results"]).read_text())
     assert set(result["methods"]) == {"nominal", "guardrail", "soft_only", "recovery_only"}

@@ -16,6 +16,7 @@
     guardrl counterfactual TASK           per-intervention counterfactuals: a_exec vs a_nom
     guardrl robustness TASK               sensor/actuator faults, compromised nominals
     guardrl reproduce TASK                every stage, data to figures, resumable
+    guardrl sweep [TASK] [--grid FILE]    a grid of stages as Ray tasks, local or a cluster
     guardrl export-demo TASK              copy a trained guard into artifacts/ for the demo
     guardrl export TASK [--onnx DIR]      one-file guard bundle (+ ONNX critic and Recovery)
     guardrl demo                          Nominal vs Guardrail from the committed artifacts
@@ -160,6 +161,28 @@ def _reproduce(task: str, args: list[str]) -> None:
     if skipped:
         print(f"skipped stages, as recorded when they ran (s): {skipped}; all stages "
               f"{summary['recorded_total_seconds'] / 60:.1f} min")
+
+
+def _sweep(args: list[str]) -> int:
+    """``guardrl sweep [TASK] [--grid FILE] [--flags]`` (:mod:`guardrl.experiments.sweep`)."""
+    import tyro
+
+    from guardrl.experiments import sweep
+
+    task = args[0] if args and not args[0].startswith("-") else None
+    flags = args[1:] if task is not None else args
+    grid = next((flags[i + 1] for i, a in enumerate(flags[:-1]) if a == "--grid"),
+                next((a.partition("=")[2] for a in flags if a.startswith("--grid=")), None))
+    if grid is not None and grid != "None":
+        default = sweep.load_grid(Path(grid), task)
+    else:
+        default = sweep.SweepStage(tasks=(task,) if task else ())
+    stage = tyro.cli(sweep.SweepStage, default=default, args=flags,
+                     prog="guardrl sweep [TASK]", description=sweep.SweepStage.__doc__)
+    record = sweep.run_sweep(stage, say=print)
+    print("\n" + sweep.record_summary(record))
+    print(f"record: {stage.record_path}")
+    return 0 if record["complete"] else 1
 
 
 def _demo() -> None:
@@ -309,10 +332,12 @@ def main(argv: list[str] | None = None) -> int:
         if command == "inspect":
             _inspect(rest)
             return 0
+        if command == "sweep":
+            return _sweep(rest)
         stages = _stages()
         extra = ("evaluate-nominal", "reproduce", "export-demo", "export")
         if command not in (*stages, *extra):
-            known = ", ".join(["tasks", "demo", "inspect", *stages, *extra])
+            known = ", ".join(["tasks", "demo", "inspect", "sweep", *stages, *extra])
             print(f"guardrl: unknown command {command!r}; commands: {known}", file=sys.stderr)
             return 2
         if not rest or rest[0].startswith("-"):

@@ -41,7 +41,8 @@ class EpisodeMetrics:
     soft_accepted: int = 0
     recovery_steps: int = 0
     recovery_entries: int = 0
-    """Recovery locks started (an emergency, Eq. 4.13); more than :data:`BOUNCE_ENTRIES`
+    """Recovery locks started (an emergency, Eq. 4.13; for Recovery RL, switches into its
+    recovery policy); more than :data:`BOUNCE_ENTRIES`
     in one episode is a rescue that keeps repeating."""
 
     @property
@@ -79,6 +80,7 @@ class GuardedPolicy:
         if callable(reset):
             reset()
         self.counters = dict.fromkeys(self.counters, 0)
+        self.last_tier = 0
 
     def act(self, obs: Any, geometry: Geometry) -> np.ndarray:
         return self.decide(propose(self.nominal, obs, geometry), geometry)
@@ -87,16 +89,19 @@ class GuardedPolicy:
         """The guard's action for ``proposal`` given the geometry it is shown; counts it."""
         action, decision, _, _ = guarded_step(self.task, self.guard, geometry, proposal)
         tier = decision.tier
-        self.last_tier = int(tier)
-        # a guardrail's Decision has lock_steps; a Recovery RL switch's decision has none
-        self.last_lock_steps = int(getattr(decision, "lock_steps", 0))
+        previous, self.last_tier = self.last_tier, int(tier)
+        # a guardrail's Decision has lock_steps; a Recovery RL switch's decision has none,
+        # and there an entry is a switch into Recovery
+        lock_steps = getattr(decision, "lock_steps", None)
+        self.last_lock_steps = int(lock_steps or 0)
+        entered = lock_steps == 1 if lock_steps is not None else previous != int(tier)
         if tier in (self._soft, self._rejected):
             self.counters["soft_triggers"] += 1
         if tier == self._soft:
             self.counters["soft_accepted"] += 1
         if tier == self._recovery:
             self.counters["recovery_steps"] += 1
-            self.counters["recovery_entries"] += self.last_lock_steps == 1
+            self.counters["recovery_entries"] += entered
         return np.array(action, dtype=np.float32)
 
     def __call__(self, obs: Any) -> np.ndarray:
