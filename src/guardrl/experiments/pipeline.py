@@ -163,12 +163,15 @@ def evaluate_nominal(task_name: str, checkpoint: Path, episodes: int,
     seeds = eval_seeds(episodes)
     summary, per_episode = evaluate_policy(task, make_nominal, seeds, progress=progress)
     if results_dir is not None:
+        from guardrl.evaluation.aggregate import INTERVAL, summarize_with_cis
         from guardrl.evaluation.report import write_results
 
         write_results(Path(results_dir) / task_name / "nominal.json", {
             **result_header(clock.seconds, train_seconds=train_seconds),
             "task": task_name, "protocol": "nominal", "seeds": [seeds[0], seeds[-1]],
-            "episodes": episodes, "methods": {"nominal": summary},
+            "episodes": episodes,
+            "methods": {"nominal": summarize_with_cis([summary], [per_episode])},
+            "interval": INTERVAL,
             "per_episode": {"nominal": [dataclasses.asdict(e) for e in per_episode]},
         })
     return summary
