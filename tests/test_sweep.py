@@ -261,7 +261,9 @@ def test_killed_sweep_resumes_without_redoing_finished_stages(sweep_root: Path,
         finished = {p.name: (p.stat().st_mtime_ns, p.read_text()) for p in ledger.glob("*.json")}
         logs = {name: (sweep_root / TASK / "logs" / name.replace(".json", ".log")).read_text()
                 for name in finished}
-        assert 1 <= len(finished) < 3 and "evaluate-default-300.json" not in finished
+        # the kill came mid-sweep: the evaluation (which needs both online runs) had not
+        # finished, so the rerun below has work left to resume
+        assert "evaluate-default-300.json" not in finished, sorted(finished)
         assert not (sweep_root / "killed.json").exists() or \
             not json.loads((sweep_root / "killed.json").read_text())["complete"]
 

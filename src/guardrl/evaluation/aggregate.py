@@ -13,27 +13,24 @@ mean of the resampled ``Y[seeds][:, episodes]``. :data:`REPS` resamples, the 2.5
 Why this design and not another:
 
 * The episodes are *crossed* with the seeds, not nested in them, and outcomes of one
-  initial state agree across seeds: on the committed PointMaze-Medium run
-  (``results/pointmaze-medium/guardrail.json``), Soft-only collides in 30% of the
-  3 × 100 episodes, and the three seeds agree on 93 of the 100 episodes. A hierarchical
-  bootstrap (seeds, then episodes independently within each seed) or one over all
-  seed × episode cells treats them as 300 independent episodes. Its interval for that
-  collision rate, about [0.24, 0.36], is narrower than seed 0's 100 episodes alone give
-  ([0.19, 0.37]). The two-way bootstrap draws the episode effect once per resample:
-  repeating a seed adds no width and takes none away (identical rows give exactly the
-  one-seed episode bootstrap), and it gives [0.21, 0.39] here. It counts the
-  seed-by-episode noise in both draws, so it errs wide, not narrow.
+  initial state tend to agree across seeds (every seed runs the same held-out episodes).
+  A hierarchical bootstrap (seeds, then episodes independently within each seed) or one
+  over all seed × episode cells treats 3 × 100 runs as 300 independent episodes, and its
+  interval can come out narrower than one seed's 100 episodes alone give. The two-way
+  bootstrap draws the episode effect once per resample: repeating a seed adds no width
+  and takes none away (identical rows give exactly the one-seed episode bootstrap,
+  ``tests/test_aggregate.py``). It counts the seed-by-episode noise in both draws, so it
+  errs wide, not narrow.
 * rliable's ``StratifiedBootstrap`` on the (n_seeds, n_episodes) matrix (runs × tasks)
   expresses neither design. By default it keeps the episodes fixed and resamples seeds
-  independently within each episode: that interval holds seed-to-seed noise only
-  ([0.287, 0.313] for the same row). With ``task_bootstrap`` it also resamples the
-  episodes but still draws the seeds anew for each episode, so the effect of a seed (one
-  trained guard runs all its episodes) averages out. rliable 1.2.0 also draws its
-  indices from numpy's global random state (its ``random_state`` argument does not reach
-  them), loops in Python over resamples (about 0.2 s per metric at 10,000 resamples),
+  independently within each episode: that interval holds seed-to-seed noise only. With
+  ``task_bootstrap`` it also resamples the episodes but still draws the seeds anew for
+  each episode, so the effect of a seed (one trained guard runs all its episodes)
+  averages out. rliable 1.2.0 also draws its indices from numpy's global random state
+  (its ``random_state`` argument does not reach them), loops in Python over resamples,
   and brings arch, statsmodels, pandas and seaborn; arch 7.2, the newest it allows, does
   not import with pandas 3. Here the resampling is vectorised (resample counts and one
-  matrix product per chunk of resamples): under 20 ms for all metrics of a 3 × 100 row.
+  matrix product per chunk of resamples).
 
 One seed (``n_seeds`` 1, e.g. the nominal, which the training seed does not change, or a
 robustness run) reduces to the plain bootstrap over episodes; one episode to the bootstrap

@@ -44,6 +44,30 @@ def online_dir(run_dir: Path, seed: int) -> Path:
     return Path(run_dir) / "online" / f"seed{seed}"
 
 
+def stage_outputs_present(run_dir: Path, kind: str, seed: int | None = None,
+                          online_steps: int | None = None) -> bool:
+    """Whether ``run_dir`` already holds the outputs of stage ``kind`` (``collect``,
+    ``nominal``, ``critic``, ``online`` for ``seed`` with at least ``online_steps`` steps,
+    ``calibrate`` for ``seed``): how ``guardrl reproduce`` and ``guardrl sweep`` skip work."""
+    run_dir = Path(run_dir)
+    if kind == "collect":
+        return (run_dir / "dataset" / "guardrl.json").is_file()
+    if kind == "nominal":
+        return (run_dir / "nominal" / "actor.pt").is_file()
+    if kind == "critic":
+        return (run_dir / "critic" / "critic.pt").is_file()
+    if kind in ("online", "calibrate") and seed is not None:
+        folder = online_dir(run_dir, seed)
+        if kind == "calibrate":
+            return (folder / TRIGGERS_FILE).is_file()
+        try:
+            return json.loads((folder / "summary.json").read_text())["steps"] >= \
+                (online_steps or 0)
+        except (OSError, ValueError, KeyError, TypeError):
+            return False
+    return False
+
+
 
 def save_guard_artifacts(out: Path, critic: SafetyCritic, recovery: Any,
                          stage: OnlineStage) -> None:

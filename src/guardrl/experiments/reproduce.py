@@ -11,7 +11,7 @@ from typing import Any
 from guardrl.errors import ConfigError
 from guardrl.evaluation.rollout import Stopwatch
 from guardrl.experiments import pipeline, presets
-from guardrl.experiments.artifacts import TRIGGERS_FILE, online_dir
+from guardrl.experiments.artifacts import stage_outputs_present
 from guardrl.experiments.calibrate import run_calibrate
 from guardrl.experiments.paired import OFFICIAL, run_paired, write_agreement
 from guardrl.experiments.pipeline import run_train_recovery_rl
@@ -85,11 +85,11 @@ def run_reproduce(stage: ReproduceStage, say: Any = None) -> dict[str, Any]:
         atomic_write_json(run_dir / STAGE_LEDGER, ledger)
         return out
 
-    if not (run_dir / "dataset" / "guardrl.json").is_file():
+    if not stage_outputs_present(run_dir, "collect"):
         timed("collect", pipeline.run_collect,
               dataclasses.replace(presets.collect_stage(task), run_dir=run_dir,
                                   progress=stage.progress))
-    if not (run_dir / "nominal" / "actor.pt").is_file():
+    if not stage_outputs_present(run_dir, "nominal"):
         nominal = presets.nominal_stage(task)
         if stage.nominal_steps is not None:
             nominal = dataclasses.replace(nominal, sac_her=dataclasses.replace(
@@ -97,21 +97,19 @@ def run_reproduce(stage: ReproduceStage, say: Any = None) -> dict[str, Any]:
         timed("train-nominal", pipeline.run_train_nominal,
               dataclasses.replace(nominal, run_dir=run_dir, results_dir=stage.results_dir,
                                   progress=stage.progress))
-    if not (run_dir / "critic" / "critic.pt").is_file():
+    if not stage_outputs_present(run_dir, "critic"):
         timed("train-critic", pipeline.run_train_critic,
               dataclasses.replace(presets.critic_stage(task), run_dir=run_dir,
                                   results_dir=stage.results_dir, progress=stage.progress))
     base = presets.online_stage(task)
     for seed in stage.training_seeds:
-        summary_path = online_dir(run_dir, seed) / "summary.json"
-        if summary_path.is_file() and json.loads(summary_path.read_text())["steps"] >= \
-                stage.online_steps:
+        if stage_outputs_present(run_dir, "online", seed, stage.online_steps):
             continue
         timed(f"train-guard seed {seed}", pipeline.run_train_guard, dataclasses.replace(
             base, run_dir=run_dir, progress=stage.progress,
             online=dataclasses.replace(base.online, total_steps=stage.online_steps, seed=seed)))
     if presets.preset(task).calibrate_triggers and any(
-            not (online_dir(run_dir, s) / TRIGGERS_FILE).is_file() for s in stage.training_seeds):
+            not stage_outputs_present(run_dir, "calibrate", s) for s in stage.training_seeds):
         timed("calibrate-triggers", pipeline.run_calibrate_triggers, dataclasses.replace(
             presets.calibrate_triggers_stage(task), run_dir=run_dir,
             training_seeds=stage.training_seeds, progress=stage.progress))

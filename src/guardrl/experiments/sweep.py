@@ -494,25 +494,11 @@ def read_marker(spec: StageSpec) -> dict[str, Any] | None:
 def outputs_present(spec: StageSpec) -> bool:
     """Whether the stage's artifacts exist without a marker (made by ``guardrl reproduce``
     or by hand), checked as ``guardrl reproduce`` checks them."""
-    from guardrl.experiments.artifacts import TRIGGERS_FILE, online_dir
+    from guardrl.experiments.artifacts import stage_outputs_present
 
-    if spec.kind == "collect":
-        return (spec.task_dir / "dataset" / "guardrl.json").is_file()
-    if spec.kind == "nominal":
-        return (spec.task_dir / "nominal" / "actor.pt").is_file()
-    if spec.kind == "critic":
-        return (spec.task_dir / "critic" / "critic.pt").is_file()
-    if spec.kind in ("online", "calibrate"):
-        assert spec.seed is not None and spec.online_steps is not None
-        folder = online_dir(spec.run_dir, spec.seed)
-        if spec.kind == "calibrate":
-            return (folder / TRIGGERS_FILE).is_file()
-        try:
-            return json.loads((folder / "summary.json").read_text())["steps"] >= \
-                spec.online_steps
-        except (OSError, ValueError, KeyError, TypeError):
-            return False
-    return False
+    shared = spec.kind in ("collect", "nominal", "critic")
+    return stage_outputs_present(spec.task_dir if shared else spec.run_dir, spec.kind,
+                                 spec.seed, spec.online_steps)
 
 
 def config_digest(config: Any) -> str:

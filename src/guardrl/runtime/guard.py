@@ -250,8 +250,7 @@ class Guardrail:
         """Run every compiled path once on synthetic inputs; returns the seconds it took.
 
         The first call of each numba kernel in a process loads it from its cache (hundreds
-        of ms), and Python specialises a function's bytecode only after its first few calls,
-        so without this the first real decisions of each tier would stall. The guard
+        of ms), so without this the first real decision of each tier would stall. The guard
         decides, on a synthetic state, :data:`_WARM_REPEATS` times down every branch
         (gated, critic at a_nom, soft correction, emergency Recovery, the settled release, a
         batch of two); its generator, lock and config are restored afterwards, so warming
@@ -793,8 +792,10 @@ class Guardrail:
 
 
 _WARM_REPEATS = 16
-"""Decisions per branch in :meth:`Guardrail.warm_up` (Python 3.11 specialises bytecode
-after 8 calls of a function)."""
+"""Decisions per branch in :meth:`Guardrail.warm_up`. One already loads every kernel; the
+repeats cost a few ms and cover Python's bytecode specialisation (after 8 calls), though
+the first real decision after ``load`` stays 2-3x its median from cold caches
+(``scripts/first_decision_pieces.py``)."""
 
 _NO_WARM = np.zeros(0, dtype=bool)
 _NO_ROWS: frozenset[int] = frozenset()

@@ -62,7 +62,6 @@ class _TwinViews(NamedTuple):
     x: np.ndarray
     acts: list[np.ndarray]
     acts_t: tuple[np.ndarray, ...]
-    grads_t: tuple[np.ndarray, ...]
     grads: list[np.ndarray]
     masks: list[np.ndarray]
     seed: np.ndarray
@@ -74,8 +73,6 @@ class _TwinViews(NamedTuple):
     hard: np.ndarray
     soft: np.ndarray
     dis: np.ndarray
-    center: np.ndarray
-    """(n, A) work rows: the refined points of a compiled soft correction."""
 
 
 class NumpyTwinCritic:
@@ -215,7 +212,6 @@ class NumpyTwinCritic:
         f = self.feature_dim
         np.copyto(self._w0a, self._wa[0][:, :, f : f + self.action_dim])
         self._wta_t = tuple(self._wta)
-        self._wa_t = tuple(self._wa)
         self._plain = (tuple(self._wt), tuple(self._bp), tuple(self._w))
 
     def _alloc(self, capacity: int) -> None:
@@ -234,7 +230,7 @@ class NumpyTwinCritic:
         self._bmasks = [buf(2 * c * w) for w in self._widths[:-1]]
         self._bflat = {name: buf(size * c) for name, size in (
             ("seed", 4), ("ga", 2 * a), ("gsum", a), ("coef", 2), ("rmin", 1),
-            ("hard", 1), ("soft", 1), ("dis", 1), ("center", a))}
+            ("hard", 1), ("soft", 1), ("dis", 1))}
         self._bsel = buf(2 * c, dtype=bool)
         self._views: dict[int, _TwinViews] = {}
 
@@ -258,7 +254,6 @@ class NumpyTwinCritic:
             x=self._bx[: n * d].reshape(n, d),
             acts=acts,
             acts_t=tuple(acts),
-            grads_t=tuple(grads),
             grads=grads,
             masks=[b[: 2 * n * w].reshape(2, n, w) for b, w in zip(self._bmasks, ws, strict=False)],
             seed=part("seed", 2, n, 2),
@@ -270,7 +265,6 @@ class NumpyTwinCritic:
             hard=part("hard", n),
             soft=part("soft", n),
             dis=part("dis", n),
-            center=part("center", n, a),
         )
         if len(self._views) < 512:
             self._views[n] = v
