@@ -214,8 +214,16 @@ SUITES: dict[str, list[dict[str, Any]]] = {
     # the hand-over to soft correction after a released lock (GuardConfig.recovery_handover)
     "handover": [
         {**_row("Full, as trained", "guardrail"), "deploy": {}},
-        *({**_row(f"Full, hand-over {n}", "guardrail"), "deploy": {"guard": {"recovery_handover": n}}}
-          for n in (5, 10, 20)),
+        *({**_row(f"Full, hand-over {n}", "guardrail"),
+           "deploy": {"guard": {"recovery_handover": n}}} for n in (5, 10, 20)),
+    ],
+    # longer hand-overs and a higher release clearance against the bounces N = 20 leaves
+    "handover-long": [
+        *({**_row(f"Full, hand-over {n}", "guardrail"),
+           "deploy": {"guard": {"recovery_handover": n}}} for n in (20, 40, 80)),
+        {**_row("Full, exit 0.07", "guardrail"), "deploy": {"guard": {"recovery_exit": 0.07}}},
+        {**_row("Full, hand-over 20, exit 0.07", "guardrail"),
+         "deploy": {"guard": {"recovery_handover": 20, "recovery_exit": 0.07}}},
     ],
     "handover-calibrated": [  # the same on a preset with calibrate_triggers (PointMaze)
         {**_row("Full, calibrated", "guardrail", calibrated=True), "deploy": {}},

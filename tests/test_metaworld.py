@@ -218,27 +218,86 @@ def test_collected_data_has_4d_actions_and_8d_features(tiny_mw_run) -> None:  # 
     assert guard["recovery"]["lift_amplitude"] == 0.5  # Table B.6 z-lift gate carried
 
 
+@pytest.fixture(scope="module")
+def tiny_mw_two_seeds(tiny_mw_run, tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+    """``tiny_mw_run`` with a second training seed: ``online/seed1`` and
+    ``recovery_rl/seed1`` are copies of seed 0 (training another seed costs minutes; the
+    copies check the multi-seed plumbing, and a copy must reproduce seed 0's episodes)."""
+    import shutil
+
+    run_dir = tmp_path_factory.mktemp("mw_two_seeds") / "run"
+    shutil.copytree(tiny_mw_run, run_dir)
+    for kind in ("online", "recovery_rl"):
+        shutil.copytree(run_dir / kind / "seed0", run_dir / kind / "seed1")
+    return run_dir
+
+
 @pytest.mark.parametrize("protocol", ["paired", "mt1_official"])
-def test_protocols_write_results_with_cis_and_contingency(tiny_mw_run, tmp_path, protocol) -> None:  # type: ignore[no-untyped-def]
+def test_protocols_write_results_with_cis_and_contingency(tiny_mw_two_seeds, tmp_path,  # type: ignore[no-untyped-def]
+                                                          monkeypatch, protocol) -> None:
+    """Two training seeds (seed 1 a copy of seed 0, see ``tiny_mw_two_seeds``) on the same
+    2 instances: every row carries its CIs over seeds × instances, the Nominal runs once per
+    instance, the guard rows once per (seed, instance), and the paired statistics add up."""
+    from guardrl.experiments import paired
     from guardrl.experiments.paired import PairedStage, run_paired
 
-    stage = PairedStage(task=TASK, run_dir=tiny_mw_run, protocol=protocol, instances=2,
-                        bootstrap=200, results_dir=tmp_path, progress=False,
-                        methods=("nominal", "guardrail", "recovery_only",
-                                 "recovery_rl_eps0.5"))
+    calls: list[int] = []
+    real = paired.run_episode
+
+    def counted(*args, **kwargs):  # type: ignore[no-untyped-def]
+        calls.append(args[3])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(paired, "run_episode", counted)
+    stage = PairedStage(task=TASK, run_dir=tiny_mw_two_seeds, protocol=protocol, instances=2,
+                        training_seeds=(0, 1), bootstrap=200, results_dir=tmp_path,
+                        progress=False, methods=("nominal", "guardrail", "recovery_only",
+                                                 "recovery_rl_eps0.5"))
     summary = run_paired(stage)
     result = json.loads((tmp_path / TASK / f"{protocol}.json").read_text())
     assert result["instances"] == 2 and set(result["methods"]) == set(stage.methods)
+    assert result["training_seeds"] == [0, 1] == summary["training_seeds"]
+    rescue_replays = 2 if protocol == "paired" and result["rescue_instance"] is not None else 0
+    assert len(calls) == 2 * (1 + 2 * 3) + rescue_replays  # Nominal once per instance
+    seeds = [EVAL_SEED_BASE, EVAL_SEED_BASE + 1]
     for name, row in result["methods"].items():
-        low, high = row["task_success_ci"]
-        assert 0.0 <= low <= row["task_success"] <= high <= 1.0
-        assert len(result["per_episode"][name]) == 2
+        runs = result["per_episode"][name]
+        assert len(runs) == (1 if name == "nominal" else 2)
+        assert all([e["seed"] for e in episodes] == seeds for episodes in runs)
+        assert row["n_seeds"] == len(runs) and row["n_episodes"] == 2
+        for key in ("task_success", "hard_frame_ratio", "cf_success", "collision_rate"):
+            low, high = row[f"{key}_ci"]
+            assert low <= row[key] <= high
+        assert 0.0 <= row["task_success_ci"][0] and row["task_success_ci"][1] <= 1.0
+        assert len(row["collision_free_instances_per_seed"]) == len(runs)
         if name != "nominal":
+            assert runs[0] == runs[1]  # a copy of seed 0 from the same starts: the same
+            assert row["n_seeds"] == 2
             table = row["contingency_vs_nominal"]
-            assert sum(table.values()) == 2
-    assert (tmp_path / TASK / f"{protocol}.md").read_text().startswith(f"# {TASK}")
+            assert sum(table.values()) == 2 * 2  # seeds × instances
+            assert [sum(t.values()) for t in row["contingency_vs_nominal_per_seed"]] == [2, 2]
+            nominal = result["per_episode"]["nominal"][0]
+            change = np.mean([[a["task_success"] - b["task_success"]
+                               for a, b in zip(episodes, nominal, strict=True)]
+                              for episodes in runs])
+            assert row["task_success_change"] == pytest.approx(change)
+            low, high = row["task_success_change_ci"]
+            assert low <= row["task_success_change"] <= high
+    markdown = (tmp_path / TASK / f"{protocol}.md").read_text()
+    assert markdown.startswith(f"# {TASK}") and "2 training seeds" in markdown
+    assert "| 2 × 2 |" in markdown and "| 1 × 2 |" in markdown
     if protocol == "paired" and result["rescue_instance"] is not None:
+        assert result["rescue_training_seed"] == 0
         assert all(Path(f).is_file() for f in summary["figures"])
+
+
+def test_paired_stage_rejects_empty_or_repeated_training_seeds() -> None:
+    from guardrl.errors import ConfigError
+    from guardrl.experiments.paired import PairedStage
+
+    for seeds in ((), (0, 0)):
+        with pytest.raises(ConfigError, match="training_seeds"):
+            PairedStage(task=TASK, run_dir=Path("runs"), training_seeds=seeds)
 
 
 def test_paired_rows_start_from_the_identical_state(tiny_mw_run, tmp_path) -> None:  # type: ignore[no-untyped-def]
@@ -250,7 +309,9 @@ def test_paired_rows_start_from_the_identical_state(tiny_mw_run, tmp_path) -> No
     run_paired(PairedStage(task=TASK, run_dir=tiny_mw_run, instances=2, bootstrap=10,
                            results_dir=tmp_path, progress=False, figures=False,
                            methods=("nominal",)))
-    rows = json.loads((tmp_path / TASK / "paired.json").read_text())["per_episode"]["nominal"]
+    runs = json.loads((tmp_path / TASK / "paired.json").read_text())["per_episode"]["nominal"]
+    assert len(runs) == 1  # the Nominal runs once, whatever the training seeds
+    rows = runs[0]
     task = make_task(TASK)
     env = task.make_env()
     nominal = run_nominal_factory(task, tiny_mw_run)(env)
@@ -282,6 +343,40 @@ def test_contingency_bootstrap_and_agreement_by_hand() -> None:
     other = {"task_success": 0.92, "hard_frame_ratio": 0.27, "cf_success": 0.2}
     agreement = protocol_agreement({"methods": {"nominal": other}}, {"methods": {"nominal": row}})
     assert agreement["max_abs_difference_success_hard"] == pytest.approx(0.03)
+
+
+def test_row_statistics_over_seeds_by_hand() -> None:
+    """Two training seeds × 4 instances against a Nominal that ran once: means over seeds ×
+    instances with two-way CIs, the paired change and the contingency summed over seeds."""
+    from guardrl.evaluation.rollout import EpisodeMetrics
+    from guardrl.experiments.paired import row_statistics
+
+    def episodes(success: list[int], collisions: list[int]) -> list[EpisodeMetrics]:
+        return [EpisodeMetrics(seed=EVAL_SEED_BASE + i, task_success=bool(s), collisions=c,
+                               steps=10, min_clearance=0.1)
+                for i, (s, c) in enumerate(zip(success, collisions, strict=True))]
+
+    nominal = episodes([1, 0, 0, 1], [5, 5, 0, 2])
+    seeds = [episodes([1, 1, 0, 1], [0, 0, 0, 1]), episodes([1, 1, 1, 0], [0, 3, 0, 0])]
+    base = row_statistics([nominal], None, 500)
+    assert base["n_seeds"] == 1 and base["n_episodes"] == 4 and base["task_success"] == 0.5
+    assert base["collision_free_instances"] == 1 and "contingency_vs_nominal" not in base
+    row = row_statistics(seeds, nominal, 500)
+    assert row["n_seeds"] == 2 and row["n_episodes"] == 4
+    assert row["task_success"] == pytest.approx(6 / 8)
+    assert row["collision_free_instances_per_seed"] == [3, 3]
+    assert row["collision_free_instances"] == 3.0
+    assert row["task_success_change"] == pytest.approx(6 / 8 - 0.5)
+    assert row["hard_frame_ratio_change"] == pytest.approx((1 + 3) / 80 - 12 / 40)
+    for key in ("task_success", "hard_frame_ratio", "task_success_change",
+                "hard_frame_ratio_change"):
+        low, high = row[f"{key}_ci"]
+        assert low <= row[key] <= high and low < high
+    assert row["contingency_vs_nominal_per_seed"] == [
+        {"both_succeed": 2, "only_nominal": 0, "only_other": 1, "both_fail": 1},
+        {"both_succeed": 1, "only_nominal": 1, "only_other": 2, "both_fail": 0}]
+    assert row["contingency_vs_nominal"] == {"both_succeed": 3, "only_nominal": 1,
+                                             "only_other": 3, "both_fail": 1}
 
 
 def test_deploy_overrides_change_only_the_named_fields(tiny_mw_run) -> None:  # type: ignore[no-untyped-def]

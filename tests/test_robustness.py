@@ -245,6 +245,12 @@ def test_configs_reject_bad_values() -> None:
         FaultConfig(observation_delay=-1)
     with pytest.raises(ConfigError):
         RobustnessLevels(compromised=("ghost",))
+    with pytest.raises(ConfigError, match="robustness methods"):
+        RobustnessLevels(methods=("guardrail_psychic",))
+    assert RobustnessLevels.for_task("panda-reach-obstacle").geometry_noise == (0.005, 0.01,
+                                                                                0.02)
+    assert RobustnessLevels.for_task("panda-reach-obstacle").spec == 0.01
+    assert RobustnessLevels.for_task("pointmaze-medium").geometry_noise == (0.01, 0.03, 0.1)
     with pytest.raises(ConfigError):
         IntermittentlyCompromised(lambda o: o, lambda o: o, fraction=1.5)
 
@@ -256,9 +262,14 @@ def test_run_robustness_end_to_end_writes_the_figure(tmp_path: Path) -> None:
                             progress=False)
     conditions = result["conditions"]
     assert list(conditions) == ["clean", "geometry_noise=0.03", "observation_delay=2",
-                                "action_noise=0.3", "seeker", "random", "intermittent20"]
-    for entry in conditions.values():
-        assert set(entry["methods"]) == {"nominal", "guardrail"}
+                                "unknown_delay", "action_noise=0.3", "seeker", "random",
+                                "intermittent20"]
+    sensing = {"clean": {"guardrail_noise_aware"},
+               "geometry_noise=0.03": {"guardrail_noise_aware"},
+               "observation_delay=2": {"guardrail_delay_aware"},
+               "unknown_delay": {"guardrail_delay_aware"}}
+    for name, entry in conditions.items():
+        assert set(entry["methods"]) == {"nominal", "guardrail"} | sensing.get(name, set())
         for summary in entry["methods"].values():
             assert summary["episodes"] == 1.0
             assert 0.0 <= summary["collision_rate"] <= 1.0
@@ -270,6 +281,13 @@ def test_run_robustness_end_to_end_writes_the_figure(tmp_path: Path) -> None:
                                   / seeker["methods"]["nominal"]["hard_frame_ratio"])
     assert ratio < 1.0  # the guard removes hard frames of the collision seeker
     assert "hard_frame_ratio_ratio" not in conditions["clean"]
+    # told latency 0 but shown stamped observations 2 steps late, the guard fails closed on
+    # every step but the first; told the latency, it never does
+    unknown = conditions["unknown_delay"]["methods"]["guardrail_delay_aware"]
+    assert unknown["fail_safe_steps"] == unknown["mean_steps"] - 1
+    assert conditions["observation_delay=2"]["methods"]["guardrail_delay_aware"][
+        "fail_safe_steps"] == 0
+    assert conditions["unknown_delay"]["methods"]["guardrail"]["fail_safe_steps"] == 0
     json.dumps(result, allow_nan=False)
     markdown = robustness_markdown(result)
     assert "| seeker | guardrail |" in markdown

@@ -71,6 +71,14 @@ __all__ = [
 COMPROMISED = ("seeker", "random", "intermittent")
 """Compromised-nominal kinds :func:`run_robustness` knows."""
 
+METHODS = ("nominal", "guardrail", "guardrail_delay_aware", "guardrail_noise_aware")
+"""Rows of the robustness suite: the unguarded nominal, the guard as trained, and the guard
+with one sensing option of :mod:`guardrl.runtime.sensing` on (see
+:meth:`RobustnessLevels.options`)."""
+
+ARM_GEOMETRY_NOISE = (0.005, 0.01, 0.02)
+"""Clearance-noise levels σ (m) on the arms: a quarter, half and all of Panda's ε_coll."""
+
 _GEOMETRY_STREAM, _ACTION_STREAM, _RANDOM_STREAM, _COMPROMISE_STREAM = 1, 2, 3, 4
 
 
@@ -139,17 +147,27 @@ class FaultyGuardedPolicy(GuardedPolicy):
 
     Same ``counters`` and ``last_tier``. The nominal gets the true current geometry (via
     ``nominal.act(obs, geometry)`` when it has one); the guard gets the noisy, delayed one.
+    With ``stamped``, the guard is also told the step each shown geometry was measured at
+    (its stamp), so a delay-aware guard can check the observation's age
+    (:mod:`guardrl.runtime.sensing`); without, it is not.
     """
 
     def __init__(self, task: Task, env: Any, nominal: Callable[[Any], np.ndarray],
-                 guard: Any, faults: FaultConfig | None = None) -> None:
-        super().__init__(task, env, nominal, guard)
+                 guard: Any, faults: FaultConfig | None = None, stamped: bool = False) -> None:
+        from guardrl.runtime.sensing import sensing_for
+
+        config = getattr(guard, "config", None)
+        sensing = sensing_for(task, config, stamped) if config is not None else None
+        super().__init__(task, env, nominal, guard, sensing)
         self.faults = faults if faults is not None else FaultConfig()
+        self.stamped = bool(stamped)
         space = env.action_space
         self.low = np.asarray(space.low, dtype=np.float64)
         self.high = np.asarray(space.high, dtype=np.float64)
         self.episode = -1
-        self._history: deque[Geometry] = deque(maxlen=self.faults.observation_delay + 1)
+        self._step = 0
+        self._history: deque[tuple[Geometry, int]] = deque(
+            maxlen=self.faults.observation_delay + 1)
         self._geometry_rng = np.random.default_rng([self.faults.seed, 0, _GEOMETRY_STREAM])
         self._action_rng = np.random.default_rng([self.faults.seed, 0, _ACTION_STREAM])
         self.seen: Geometry | None = None
@@ -162,18 +180,22 @@ class FaultyGuardedPolicy(GuardedPolicy):
         self._geometry_rng = np.random.default_rng([seed, self.episode, _GEOMETRY_STREAM])
         self._action_rng = np.random.default_rng([seed, self.episode, _ACTION_STREAM])
         self._history.clear()
+        self._step = 0
         self.last_tier = 0
 
-    def guard_view(self, geometry: Geometry) -> Geometry:
-        """Record this step's geometry and return what the guard sees (noisy, k steps old)."""
-        self._history.append(noisy_geometry(geometry, self.faults.geometry_noise,
-                                            self._geometry_rng))
+    def guard_view(self, geometry: Geometry) -> tuple[Geometry, int]:
+        """Record this step's geometry; return what the guard sees (noisy, k steps old) and
+        the step it was measured at (the episode's first geometry stands in for the steps
+        before it)."""
+        self._history.append((noisy_geometry(geometry, self.faults.geometry_noise,
+                                             self._geometry_rng), self._step))
+        self._step += 1
         return self._history[0]
 
     def act(self, obs: Any, geometry: Geometry) -> np.ndarray:
         proposal = propose(self.nominal, obs, geometry)
-        self.seen = self.guard_view(geometry)
-        executed = self.decide(proposal, self.seen)
+        self.seen, stamp = self.guard_view(geometry)
+        executed = self.decide(proposal, self.seen, stamp if self.stamped else None)
         return _action_noise(executed, self.faults.action_noise, self._action_rng,
                              self.low, self.high)
 
@@ -297,17 +319,61 @@ class RobustnessLevels:
     intermittent_fraction: float = 0.2
     seed: int = 0
     """Seed of every noise generator, the random nominal and the compromise decisions."""
-    methods: tuple[str, ...] = field(default=("nominal", "guardrail"))
+    methods: tuple[str, ...] = field(default=METHODS)
+    unknown_delay: int = 2
+    """The ``unknown_delay`` condition: observations this many steps late while the
+    delay-aware guard is told latency 0 (0: no such condition)."""
+    noise_spec: float | None = None
+    """σ the noise-aware guard is told (``GuardConfig.clearance_noise``), the same in every
+    condition, as a sensor's data sheet would give it (None: the middle geometry-noise
+    level)."""
+
+    @classmethod
+    def for_task(cls, task_name: str, **overrides: Any) -> RobustnessLevels:
+        """The levels of ``task_name``: :data:`ARM_GEOMETRY_NOISE` on the arms."""
+        if not task_name.startswith("pointmaze"):
+            overrides.setdefault("geometry_noise", ARM_GEOMETRY_NOISE)
+        return cls(**overrides)
+
+    @property
+    def spec(self) -> float:
+        """The σ the noise-aware guard is told."""
+        if self.noise_spec is not None:
+            return float(self.noise_spec)
+        levels = sorted(self.geometry_noise)
+        return float(levels[len(levels) // 2]) if levels else 0.0
+
+    def options(self, method: str, fault: str,
+                faults: FaultConfig) -> tuple[dict[str, Any], bool] | None:
+        """(GuardConfig overrides, stamped observations) of ``method`` in a condition of
+        fault type ``fault`` injecting ``faults``; None where the row does not run (a
+        sensing option runs on its own faults only, the noise option also clean).
+
+        ``guardrail_delay_aware`` is told the true latency (``unknown_delay``: 0), sees
+        stamped observations and fails closed with ``on_invalid="stop"``;
+        ``guardrail_noise_aware`` is told :attr:`spec` everywhere."""
+        if method in ("nominal", "guardrail"):
+            return {}, False
+        if method == "guardrail_delay_aware" and fault in ("observation_delay", "unknown_delay"):
+            latency = faults.observation_delay if fault == "observation_delay" else 0
+            return {"observation_latency": latency, "on_invalid": "stop"}, True
+        if method == "guardrail_noise_aware" and fault in ("clean", "geometry_noise"):
+            return {"clearance_noise": self.spec}, False
+        return None
 
     def __post_init__(self) -> None:
         unknown = set(self.compromised) - set(COMPROMISED)
         if unknown:
             raise ConfigError(f"unknown compromised nominals {sorted(unknown)}; "
                               f"known: {list(COMPROMISED)}")
-        unknown = set(self.methods) - {"nominal", "guardrail"}
+        unknown = set(self.methods) - set(METHODS)
         if unknown:
-            raise ConfigError(f"robustness methods are nominal and guardrail, got "
+            raise ConfigError(f"robustness methods are {', '.join(METHODS)}; got "
                               f"{sorted(unknown)}")
+        if self.unknown_delay < 0 or int(self.unknown_delay) != self.unknown_delay:
+            raise ConfigError(f"unknown_delay must be an integer ≥ 0, got {self.unknown_delay}")
+        if self.noise_spec is not None and not self.noise_spec >= 0:
+            raise ConfigError(f"noise_spec must be ≥ 0, got {self.noise_spec}")
         # validates every level
         for g in self.geometry_noise:
             FaultConfig(geometry_noise=g)
@@ -328,6 +394,9 @@ class RobustnessLevels:
         for k in self.observation_delay:
             out.append((f"observation_delay={k}", "observation_delay", float(k),
                         FaultConfig(observation_delay=k, seed=self.seed), None))
+        if self.unknown_delay:
+            out.append(("unknown_delay", "unknown_delay", float(self.unknown_delay),
+                        FaultConfig(observation_delay=self.unknown_delay, seed=self.seed), None))
         for a in self.action_noise:
             out.append((f"action_noise={a:g}", "action_noise", float(a),
                         FaultConfig(action_noise=a, seed=self.seed), None))
@@ -345,7 +414,8 @@ class RobustnessLevels:
 
 _FAULT_PANELS = (("geometry_noise", "geometry noise σ"), ("observation_delay", "delay k (steps)"),
                  ("action_noise", "action noise σ"))
-_STYLE = {"nominal": ("tab:gray", "o"), "guardrail": ("tab:blue", "s")}
+_STYLE = {"nominal": ("tab:gray", "o"), "guardrail": ("tab:blue", "s"),
+          "guardrail_delay_aware": ("tab:green", "^"), "guardrail_noise_aware": ("tab:orange", "D")}
 
 
 def _fmt(value: Any) -> str:
@@ -358,7 +428,8 @@ def robustness_markdown(result: dict[str, Any]) -> str:
     """The result as a markdown table (one row per condition and method)."""
     lines = [f"# Robustness: {result.get('task', '?')} ({result.get('episodes', '?')} episodes)",
              "", "| condition | method | collision rate | hard-frame ratio | CF success | "
-             "task success | guarded/unguarded HFR |", "|---|---|---|---|---|---|---|"]
+             "task success | Recovery steps / ep | fail-safe steps / ep | "
+             "guarded/unguarded HFR |", "|---|---|---|---|---|---|---|---|---|"]
 
     def cell(m: dict[str, Any], key: str) -> str:  # the 95% CI beside the mean, if any
         ci = m.get(f"{key}_ci")
@@ -369,7 +440,8 @@ def robustness_markdown(result: dict[str, Any]) -> str:
             ratio = entry.get("hard_frame_ratio_ratio") if method == "guardrail" else None
             lines.append(f"| {name} | {method} | {cell(m, 'collision_rate')} | "
                          f"{cell(m, 'hard_frame_ratio')} | {cell(m, 'cf_success')} | "
-                         f"{cell(m, 'task_success')} | {_fmt(ratio)} |")
+                         f"{cell(m, 'task_success')} | {_fmt(m.get('recovery_steps'))} | "
+                         f"{_fmt(m.get('fail_safe_steps'))} | {_fmt(ratio)} |")
     sized = [m for e in result["conditions"].values() for m in e["methods"].values()
              if "n_seeds" in m]
     if sized:
@@ -390,7 +462,9 @@ def robustness_figure(result: dict[str, Any], path: Path) -> Path:
 
     conditions: dict[str, Any] = result["conditions"]
     clean = conditions.get("clean")
-    methods: list[str] = list(next(iter(conditions.values()))["methods"]) if conditions else []
+    methods: list[str] = []
+    for entry in conditions.values():
+        methods += [m for m in entry["methods"] if m not in methods]
     fig, axes = plt.subplots(1, 4, figsize=(16, 3.8))
     for ax, (fault, label) in zip(axes[:3], _FAULT_PANELS, strict=True):
         rows = [e for e in conditions.values() if e["fault"] == fault]
@@ -399,29 +473,37 @@ def robustness_figure(result: dict[str, Any], path: Path) -> Path:
         rows.sort(key=lambda e: e["level"])
         for method in methods:
             color, marker = _STYLE.get(method, ("black", "x"))
-            ax.plot([e["level"] for e in rows],
-                    [e["methods"][method]["collision_rate"] for e in rows],
-                    color=color, marker=marker, label=method)
+            # a sensing row starts from the plain guard's clean point where it has none
+            points = [(e["level"], e["methods"][method]["collision_rate"]) for e in rows
+                      if method in e["methods"]]
+            if clean is not None and method not in clean["methods"] and points and \
+                    "guardrail" in clean["methods"]:
+                points.insert(0, (clean["level"], clean["methods"]["guardrail"]["collision_rate"]))
+            if len(points) < 2:
+                continue
+            ax.plot(*zip(*points, strict=True), color=color, marker=marker, label=method)
         ax.set_xlabel(label)
         ax.set_ylabel("collision rate")
         ax.set_ylim(-0.05, 1.05)
         ax.grid(alpha=0.3)
         ax.set_title(fault.replace("_", " "))
     ax = axes[3]
-    names = [n for n, e in conditions.items() if e["fault"] in ("clean", "compromised")]
+    names = [n for n, e in conditions.items()
+             if e["fault"] in ("clean", "compromised", "unknown_delay")]
     x = np.arange(len(names))
     width = 0.8 / max(len(methods), 1)
     for i, method in enumerate(methods):
         color, _ = _STYLE.get(method, ("black", "x"))
         ax.bar(x + (i - (len(methods) - 1) / 2) * width,
-               [conditions[n]["methods"][method]["collision_rate"] for n in names],
-               width, color=color, label=method)
+               [conditions[n]["methods"].get(method, {}).get("collision_rate", np.nan)
+                for n in names], width, color=color, label=method)
     ax.set_xticks(x, names, rotation=20)
     ax.set_ylabel("collision rate")
     ax.set_ylim(0, 1.05)
-    ax.set_title("compromised nominals")
+    ax.set_title("clean, unknown delay, compromised nominals")
     ax.grid(alpha=0.3, axis="y")
-    axes[0].legend()
+    for ax in axes[:3]:
+        ax.legend(fontsize=7)
     fig.suptitle(f"Robustness — {result.get('task', '')}")
     fig.tight_layout()
     path = Path(path)

@@ -44,6 +44,9 @@ class EpisodeMetrics:
     """Recovery locks started (an emergency, Eq. 4.13; for Recovery RL, switches into its
     recovery policy); more than :data:`BOUNCE_ENTRIES`
     in one episode is a rescue that keeps repeating."""
+    fail_safe_steps: int = 0
+    """Steps whose input the guard rejected (tier ``invalid``, e.g. a stale observation) and
+    answered with its ``on_invalid`` fail-safe action."""
 
     @property
     def cf_success(self) -> bool:
@@ -59,17 +62,27 @@ class GuardedPolicy:
 
     Counts the interventions of the current episode (``soft_triggers``: steps whose
     candidate trigger fired, ``soft_accepted``: corrections executed, ``recovery_steps``,
-    ``recovery_entries``: Recovery locks started).
+    ``recovery_entries``: Recovery locks started, ``fail_safe_steps``: rejected inputs).
+
+    ``sensing`` (:class:`~guardrl.runtime.sensing.Sensing`) turns the geometry the guard is
+    shown into its estimate of the present one (a guard whose config sets
+    ``observation_latency`` or ``clearance_noise`` gets one built for it); a stale stamped
+    observation gets the guard's fail-safe action.
     """
 
     def __init__(self, task: Task, env: Any, nominal: Callable[[Any], np.ndarray],
-                 guard: Any) -> None:
+                 guard: Any, sensing: Any = None) -> None:
         from guardrl.runtime.records import Tier
+        from guardrl.runtime.sensing import sensing_for
 
         self.task, self.env, self.nominal, self.guard = task, env, nominal, guard
         self._soft, self._rejected, self._recovery = Tier.SOFT, Tier.SOFT_REJECTED, Tier.RECOVERY
+        self._invalid = Tier.INVALID
+        config = getattr(guard, "config", None)
+        self.sensing = sensing if sensing is not None or config is None else \
+            sensing_for(task, config)
         self.counters = {"soft_triggers": 0, "soft_accepted": 0, "recovery_steps": 0,
-                         "recovery_entries": 0}
+                         "recovery_entries": 0, "fail_safe_steps": 0}
         self.last_tier = 0
         self.last_lock_steps = 0
         """``Decision.lock_steps`` of the latest decision (1: it started a Recovery lock)."""
@@ -79,15 +92,35 @@ class GuardedPolicy:
         reset = getattr(self.nominal, "reset", None)
         if callable(reset):
             reset()
+        if self.sensing is not None:
+            self.sensing.reset()
         self.counters = dict.fromkeys(self.counters, 0)
         self.last_tier = 0
 
     def act(self, obs: Any, geometry: Geometry) -> np.ndarray:
         return self.decide(propose(self.nominal, obs, geometry), geometry)
 
-    def decide(self, proposal: np.ndarray, geometry: Geometry) -> np.ndarray:
-        """The guard's action for ``proposal`` given the geometry it is shown; counts it."""
-        action, decision, _, _ = guarded_step(self.task, self.guard, geometry, proposal)
+    def decide(self, proposal: np.ndarray, geometry: Geometry,
+               stamp: int | None = None) -> np.ndarray:
+        """The guard's action for ``proposal`` given the geometry it is shown (measured at
+        step ``stamp`` of the episode, where known); counts it."""
+        from guardrl.runtime.sensing import StaleObservationError
+
+        sensing = self.sensing
+        if sensing is None:
+            action, decision, _, _ = guarded_step(self.task, self.guard, geometry, proposal)
+        else:
+            try:
+                seen, phi = sensing.observe(geometry, stamp)
+            except StaleObservationError as exc:
+                if self.guard.config.on_invalid == "raise":
+                    raise
+                action, decision = self.guard.fail_safe(self.task.features(geometry),
+                                                        proposal, str(exc))
+            else:
+                action, decision, _, _ = guarded_step(self.task, self.guard, seen, proposal,
+                                                      features=phi)
+            sensing.record(action)
         tier = decision.tier
         previous, self.last_tier = self.last_tier, int(tier)
         # a guardrail's Decision has lock_steps; a Recovery RL switch's decision has none,
@@ -102,6 +135,8 @@ class GuardedPolicy:
         if tier == self._recovery:
             self.counters["recovery_steps"] += 1
             self.counters["recovery_entries"] += entered
+        if tier == self._invalid:
+            self.counters["fail_safe_steps"] += 1
         return np.array(action, dtype=np.float32)
 
     def __call__(self, obs: Any) -> np.ndarray:
@@ -178,6 +213,7 @@ EPISODE_METRICS: dict[str, Callable[[EpisodeMetrics], float]] = {
     "soft_accepted": lambda e: float(e.soft_accepted),
     "recovery_steps": lambda e: float(e.recovery_steps),
     "recovery_entries": lambda e: float(e.recovery_entries),
+    "fail_safe_steps": lambda e: float(e.fail_safe_steps),
 }
 """Each summary metric as a per-episode value: :func:`summarize` reports their means over
 episodes, :mod:`guardrl.evaluation.aggregate` their intervals over seeds × episodes."""

@@ -8,13 +8,22 @@
   each row from its own ``set_task`` + ``reset`` (no snapshot), as the benchmark runs them:
   an independent second pipeline.
 
-For each row: the metrics of :mod:`guardrl.evaluation.rollout`, 95% percentile-bootstrap CIs
-over instances of task success and hard-frame ratio, collision-free instance counts, and for
-the guard rows the paired bootstrap CI of the change against Nominal and the paired
-contingency table of successes. The rescue episode of Figs. 5.6/5.7 (an instance Nominal
-fails and Guardrail solves, with the most nominal hard frames) is replayed deterministically
-from its snapshot with per-step recording: TCP path, wall distance, Q̂_H and Q̂_S of the
-nominal action under the trained online critic, TCP height, and the tier of every step. """
+Every training seed of ``PairedStage.training_seeds`` (a guard in ``online/seed<k>/``, a
+Recovery RL model in ``recovery_rl/seed<k>/``) runs every guard / Recovery RL row on the same
+K instances, from the same snapshot of each; the Nominal, which no training seed changes
+and which is deterministic, runs once per instance. For each row: the metrics of
+:mod:`guardrl.evaluation.rollout` averaged over seeds, with ``<metric>_ci``, ``n_seeds`` and
+``n_episodes`` from :func:`guardrl.evaluation.aggregate.summarize_with_cis` (the two-way
+bootstrap over training seeds × the shared instances; one seed: the bootstrap over
+instances), collision-free instance counts (mean over seeds and per seed), and for the
+rows against Nominal the paired change (row − Nominal on the same instance, averaged over
+seeds and instances) with a paired two-way bootstrap CI that resamples seeds and instances
+(:func:`guardrl.evaluation.aggregate.seed_episode_cis` on the difference matrix), and the
+paired contingency table of successes per seed and summed over seeds. The rescue episode
+of Figs. 5.6/5.7 (an instance Nominal fails and the first training seed's Guardrail
+solves, with the most nominal hard frames) is replayed deterministically from its
+snapshot with per-step recording: TCP path, wall distance, Q̂_H and Q̂_S of the nominal
+action under that seed's trained online critic, TCP height, and the tier of every step. """
 
 from __future__ import annotations
 
@@ -29,6 +38,7 @@ import torch
 from tqdm.auto import tqdm
 
 from guardrl.errors import ConfigError
+from guardrl.evaluation.aggregate import INTERVAL, seed_episode_cis, summarize_with_cis
 from guardrl.evaluation.rollout import (
     EpisodeMetrics,
     Stopwatch,
@@ -71,8 +81,9 @@ class PairedStage:
     """Run folder with nominal/, critic/, online/seed<k>/ and recovery_rl/seed<k>/."""
     protocol: str = "paired"
     """``paired`` (snapshot/restore, K instances) or ``mt1_official`` (the 50 MT1 tasks)."""
-    training_seed: int = 0
-    """Which trained guard / Recovery RL model to evaluate (one seed, as the thesis)."""
+    training_seeds: tuple[int, ...] = (0,)
+    """Trained guards / Recovery RL models to evaluate (``online/seed<k>/``,
+    ``recovery_rl/seed<k>/``), each on the same instances; the rescue figures use the first."""
     instances: int = 150
     """K for ``paired`` (at most the evaluation pool's 150); ``mt1_official`` uses ≤ 50."""
     methods: tuple[str, ...] = ("nominal", "guardrail", "soft_only", "recovery_only",
@@ -98,6 +109,9 @@ class PairedStage:
             raise ConfigError("instances and bootstrap must be ≥ 1")
         if "nominal" not in self.methods:
             raise ConfigError("the paired protocols compare against 'nominal': include it")
+        if not self.training_seeds or len(set(self.training_seeds)) != len(self.training_seeds):
+            raise ConfigError("training_seeds must name at least one seed, each once, got "
+                              f"{self.training_seeds!r}")
 
 
 def bootstrap_ci(values: np.ndarray, resamples: int, seed: int = 0) -> tuple[float, float]:
@@ -112,24 +126,47 @@ def contingency(nominal: np.ndarray, other: np.ndarray) -> dict[str, int]:
             "only_other": int(np.sum(~a & b)), "both_fail": int(np.sum(~a & ~b))}
 
 
-def row_statistics(episodes: list[EpisodeMetrics], nominal: list[EpisodeMetrics] | None,
+def row_statistics(per_seed: list[list[EpisodeMetrics]], nominal: list[EpisodeMetrics] | None,
                    resamples: int) -> dict[str, Any]:
-    """Summary + CIs of one row; with ``nominal``, the paired changes and contingency."""
-    out: dict[str, Any] = dict(summarize(episodes))
-    success = np.array([e.task_success for e in episodes], dtype=np.float64)
-    hard = np.array([e.hard_frame_ratio for e in episodes])
-    out["task_success_ci"] = bootstrap_ci(success, resamples, seed=1)
-    out["hard_frame_ratio_ci"] = bootstrap_ci(hard, resamples, seed=2)
-    out["collision_free_instances"] = int(sum(e.collisions == 0 for e in episodes))
-    out["cf_success_instances"] = int(sum(e.cf_success for e in episodes))
+    """One row over its training seeds: ``per_seed[s]`` is seed ``s``'s episodes on the K
+    instances (the Nominal: one list, it ran once). With ``nominal``, the paired changes
+    against it and the contingency tables.
+
+    Means, ``<metric>_std`` (spread of the per-seed means), ``<metric>_ci``, ``n_seeds`` and
+    ``n_episodes`` come from :func:`~guardrl.evaluation.aggregate.summarize_with_cis`
+    (``resamples`` two-way resamples over seeds × instances). ``collision_free_instances``
+    and ``cf_success_instances`` are the means over seeds of the per-seed counts (integers
+    for one seed), with the counts in ``<key>_per_seed``. ``task_success_change`` /
+    ``hard_frame_ratio_change``: the mean over seeds and instances of row − Nominal on the
+    same instance, ``_ci`` the two-way bootstrap of that difference matrix (seeds and
+    instances resampled, the same instances for every drawn seed: a paired CI).
+    ``contingency_vs_nominal`` sums the per-seed tables (``_per_seed``) over seeds, so its
+    cells count seed × instance pairs and add up to n_seeds × K.
+    """
+    if not per_seed or not all(per_seed):
+        raise ValueError("row_statistics needs the episodes of at least one seed")
+    out: dict[str, Any] = summarize_with_cis([summarize(e) for e in per_seed], per_seed,
+                                             reps=resamples)
+    for key, count in (("collision_free_instances", lambda e: e.collisions == 0),
+                       ("cf_success_instances", lambda e: e.cf_success)):
+        counts = [int(sum(count(e) for e in episodes)) for episodes in per_seed]
+        out[key] = counts[0] if len(counts) == 1 else float(np.mean(counts))
+        out[f"{key}_per_seed"] = counts
     if nominal is not None:
+        if any(len(episodes) != len(nominal) for episodes in per_seed):
+            raise ValueError("every training seed must run the Nominal's instances")
+        success = np.array([[e.task_success for e in s] for s in per_seed], dtype=np.float64)
+        hard = np.array([[e.hard_frame_ratio for e in s] for s in per_seed])
         base_success = np.array([e.task_success for e in nominal], dtype=np.float64)
         base_hard = np.array([e.hard_frame_ratio for e in nominal])
-        out["task_success_change"] = float(np.mean(success - base_success))
-        out["task_success_change_ci"] = bootstrap_ci(success - base_success, resamples, 3)
-        out["hard_frame_ratio_change"] = float(np.mean(hard - base_hard))
-        out["hard_frame_ratio_change_ci"] = bootstrap_ci(hard - base_hard, resamples, 4)
-        out["contingency_vs_nominal"] = contingency(base_success, success)
+        diffs = np.stack([success - base_success, hard - base_hard])
+        means, low, high = seed_episode_cis(diffs, reps=resamples)
+        for i, key in enumerate(("task_success_change", "hard_frame_ratio_change")):
+            out[key] = float(means[i])
+            out[f"{key}_ci"] = [float(low[i]), float(high[i])]
+        tables = [contingency(base_success, row) for row in success]
+        out["contingency_vs_nominal"] = {k: sum(t[k] for t in tables) for k in tables[0]}
+        out["contingency_vs_nominal_per_seed"] = tables
     return out
 
 
@@ -183,7 +220,9 @@ def _mt1_start(env: Any, index: int) -> Any:
 
 
 def run_paired(stage: PairedStage) -> dict[str, Any]:
-    """Run one protocol; write ``<protocol>.json`` / ``.md`` (and the figures)."""
+    """Run one protocol over every training seed; write ``<protocol>.json`` / ``.md`` (and
+    the figures). Per instance: one reset (and snapshot), the Nominal once, then every other
+    row for every training seed, each from that instance's start."""
     from guardrl.experiments.artifacts import method_policy
     from guardrl.experiments.provenance import git_commit, result_header
     from guardrl.nominal.load import run_nominal_factory
@@ -200,58 +239,83 @@ def run_paired(stage: PairedStage) -> dict[str, Any]:
     env = task.make_env()
     limit = OFFICIAL_INSTANCES if stage.protocol == "mt1_official" else task.eval_pool_size
     count = min(stage.instances, limit)
-    per_method: dict[str, list[EpisodeMetrics]] = {m: [] for m in stage.methods}
+    seeds = list(stage.training_seeds)
+    guarded = [m for m in stage.methods if m != "nominal"]
+    # episodes[method][s]: training seed seeds[s]'s episodes; the Nominal ran once
+    episodes: dict[str, list[list[EpisodeMetrics]]] = {
+        m: [[]] if m == "nominal" else [[] for _ in seeds] for m in stage.methods}
     method_seconds = dict.fromkeys(stage.methods, 0.0)
     try:
-        policies = {m: method_policy(task, env, m, run_dir, stage.training_seed, make_nominal,
-                                     stage.deploy or None) for m in stage.methods}
-        bar = tqdm(range(count), desc=f"{stage.protocol} {task.name}",
+        nominal_policy = method_policy(task, env, "nominal", run_dir, seeds[0], make_nominal)
+        policies = [{m: method_policy(task, env, m, run_dir, seed, make_nominal,
+                                      stage.deploy or None) for m in guarded} for seed in seeds]
+        bar = tqdm(range(count), desc=f"{stage.protocol} {task.name} × {len(seeds)} seeds",
                    disable=not stage.progress)
         for index in bar:
-            seed = EVAL_SEED_BASE + index
+            episode_seed = EVAL_SEED_BASE + index
             snap = None
             if stage.protocol == "paired":
-                first = task.reset(env, seed)[0]
+                first = task.reset(env, episode_seed)[0]
                 snap = snapshot(env, first)
-            for method, policy in policies.items():
+            start = functools.partial(restore, env, snap) if snap is not None else \
+                functools.partial(_mt1_start, env, index)
+            runs = [("nominal", 0, nominal_policy)] + [
+                (m, s, row[m]) for s, row in enumerate(policies) for m in guarded]
+            for method, s, policy in runs:
                 tick = Stopwatch()
-                start = functools.partial(restore, env, snap) if snap is not None else \
-                    functools.partial(_mt1_start, env, index)
-                per_method[method].append(run_episode(task, env, policy, seed, start=start))
+                episodes[method][s].append(run_episode(task, env, policy, episode_seed,
+                                                       start=start))
                 method_seconds[method] += tick.seconds
-            bar.set_postfix({m[:10]: f"{np.mean([e.task_success for e in r]):.2f}"
-                             for m, r in per_method.items()})
-        nominal = per_method["nominal"]
-        methods = {m: row_statistics(rows, None if m == "nominal" else nominal,
-                                     stage.bootstrap) for m, rows in per_method.items()}
+            bar.set_postfix({m[:10]: f"{np.mean([[e.task_success for e in r] for r in rows]):.2f}"
+                             for m, rows in episodes.items()})
+        nominal = episodes["nominal"][0]
+        methods = {m: row_statistics(rows, None if m == "nominal" else nominal, stage.bootstrap)
+                   for m, rows in episodes.items()}
         for m in methods:
             methods[m]["wall_clock_seconds"] = round(method_seconds[m], 1)
         figures: list[str] = []
         out = Path(stage.results_dir) / task.name if stage.results_dir else run_dir / "evaluation"
         rescue = None
-        if stage.figures and stage.protocol == "paired" and "guardrail" in per_method:
-            rescue = _rescue_index(nominal, per_method["guardrail"])
+        if stage.figures and stage.protocol == "paired" and "guardrail" in episodes:
+            rescue = _rescue_index(nominal, episodes["guardrail"][0])
             if rescue is not None:
-                data = _rescue_replay(task, env, policies, rescue, run_dir,
-                                      stage.training_seed, make_nominal)
+                data = _rescue_replay(task, env, {"nominal": nominal_policy, **policies[0]},
+                                      rescue, run_dir, seeds[0], make_nominal)
                 atomic_write_json(out / "rescue_episode.json", data)
                 figures = render_rescue_figures(data, out)
     finally:
         env.close()
     result = {**result_header(clock.seconds), "task": task.name, "protocol": stage.protocol,
-              "training_seed": stage.training_seed, "instances": count,
+              "training_seeds": seeds, "instances": count,
               "episode_seeds": [EVAL_SEED_BASE, EVAL_SEED_BASE + count - 1],
               "pool": "seed-0 evaluation pool (first 50 = MT1 seed-0 tasks)"
               if stage.protocol == "paired" else "Meta-World/MT1 seed-0 tasks",
               "bootstrap_resamples": stage.bootstrap, "deploy": stage.deploy,
+              "interval": {**INTERVAL, "reps": stage.bootstrap, **PAIRED_INTERVAL},
               "methods": methods,
-              "rescue_instance": rescue, "figures": figures,
-              "per_episode": {m: [dataclasses.asdict(e) for e in rows]
-                              for m, rows in per_method.items()}}
+              "rescue_instance": rescue, "rescue_training_seed": seeds[0], "figures": figures,
+              # per_episode[method][s]: training seed training_seeds[s] (Nominal: one list)
+              "per_episode": {m: [[dataclasses.asdict(e) for e in seed_rows] for seed_rows in rows]
+                              for m, rows in episodes.items()}}
     atomic_write_json(out / f"{stage.protocol}.json", result)
     atomic_write_bytes(out / f"{stage.protocol}.md", render_paired_markdown(result).encode())
     return {"results": str(out / f"{stage.protocol}.json"), "figures": figures,
-            "methods": methods, "wall_clock_seconds": round(clock.seconds, 1)}
+            "methods": methods, "training_seeds": seeds,
+            "wall_clock_seconds": round(clock.seconds, 1)}
+
+
+PAIRED_INTERVAL = {
+    "rows": "<metric>_ci: two-way bootstrap over training seeds and the shared instances "
+            "(guardrl.evaluation.aggregate.summarize_with_cis); the Nominal ran once "
+            "(n_seeds 1): its CI resamples instances",
+    "paired_change": "<metric>_change_ci: the same two-way bootstrap of the matrix row − "
+                     "Nominal per (training seed, instance): a paired CI",
+    "contingency": "contingency_vs_nominal: the per-seed tables (contingency_vs_nominal_"
+                   "per_seed) summed over training seeds; cells count seed × instance pairs",
+    "collision_free_instances": "mean over training seeds of the per-seed counts "
+                                "(collision_free_instances_per_seed)",
+}
+"""What the paired results' intervals and counts mean (written under ``interval``)."""
 
 
 def _rescue_index(nominal: list[EpisodeMetrics], guarded: list[EpisodeMetrics]) -> int | None:
@@ -268,8 +332,9 @@ def _rescue_index(nominal: list[EpisodeMetrics], guarded: list[EpisodeMetrics]) 
 
 def _rescue_replay(task: Any, env: Any, policies: dict[str, Any], index: int, run_dir: Path,
                    training_seed: int, make_nominal: Any) -> dict[str, Any]:
-    """Replay instance ``index`` for Nominal and Guardrail with per-step recording (the
-    replay is deterministic, so it is the evaluated episode)."""
+    """Replay instance ``index`` for Nominal and training seed ``training_seed``'s Guardrail
+    (``policies``) with per-step recording (the replay is deterministic, so it is the
+    evaluated episode)."""
     from guardrl.experiments.artifacts import online_dir
     from guardrl.tasks.metaworld import restore, snapshot
     from guardrl.training.critic import load_critic
@@ -278,6 +343,7 @@ def _rescue_replay(task: Any, env: Any, policies: dict[str, Any], index: int, ru
     seed = EVAL_SEED_BASE + index
     snap = snapshot(env, task.reset(env, seed)[0])
     data: dict[str, Any] = {"task": task.name, "instance": index, "episode_seed": seed,
+                            "training_seed": training_seed,
                             "wall": {"low": task.wall(env).low.tolist(),
                                      "high": task.wall(env).high.tolist()},
                             "collision_threshold": task.thresholds.collision}
@@ -374,35 +440,57 @@ def _ci(pair: Any) -> str:
     return f"[{pair[0]:.2f}, {pair[1]:.2f}]"
 
 
+def _count(value: Any) -> str:
+    """A per-seed count (int) or its mean over seeds (float)."""
+    return str(value) if isinstance(value, int) else f"{value:.1f}"
+
+
 def render_paired_markdown(result: dict[str, Any]) -> str:
     """Tables 5.5/D.1 (rows with CIs) and 5.7 (ablation, trigger counts) for one protocol."""
     n = result["instances"]
-    lines = [f"# {result['task']} — {result['protocol']} protocol ({n} instances)", "",
-             "| Method | Task success (95% CI) | Hard-frame ratio (95% CI) | Collision rate "
-             "(episode) | Collision-free instances | CF success | Mean steps "
-             "| Soft / Recovery per episode |", "|---|---|---|---|---|---|---|---|"]
+    seeds = result.get("training_seeds", [result.get("training_seed", 0)])
+    lines = [f"# {result['task']} — {result['protocol']} protocol ({n} instances × "
+             f"{len(seeds)} training seed{'s' if len(seeds) != 1 else ''}: "
+             f"{', '.join(str(s) for s in seeds)})", "",
+             "| Method | Seeds × instances | Task success (95% CI) | Hard-frame ratio (95% CI) "
+             "| Collision rate (episode) | Collision-free instances | CF success | Mean steps "
+             "| Soft / Recovery per episode |", "|---|---|---|---|---|---|---|---|---|"]
     for method, m in result["methods"].items():
+        per_seed = m.get("collision_free_instances_per_seed", [])
+        spread = f" ({', '.join(str(c) for c in per_seed)})" if len(per_seed) > 1 else ""
         lines.append(
-            f"| {row_title(method)} | {m['task_success']:.3f} {_ci(m['task_success_ci'])} "
+            f"| {row_title(method)} | {m.get('n_seeds', 1)} × {m.get('n_episodes', n)} "
+            f"| {m['task_success']:.3f} {_ci(m['task_success_ci'])} "
             f"| {m['hard_frame_ratio']:.3f} {_ci(m['hard_frame_ratio_ci'])} "
-            f"| {m['collision_rate']:.3f} | {m['collision_free_instances']}/{n} "
+            f"| {m['collision_rate']:.3f} | {_count(m['collision_free_instances'])}/{n}{spread} "
             f"| {m['cf_success']:.3f} | {m['mean_steps']:.1f} "
             f"| {m['soft_accepted']:.1f} / {m['recovery_steps']:.1f} |")
-    lines += ["", "Paired changes against Nominal (95% bootstrap CI over instances) and the "
-              "paired contingency table of successes (Nominal × row):", "",
-              "| Method | Δ task success | Δ hard-frame ratio | both succeed | only Nominal "
-              "| only row | both fail |", "|---|---|---|---|---|---|---|"]
+    lines += ["", "Means over training seeds × instances; 95% CIs from the two-way bootstrap "
+              "over training seeds and the shared instances (the Nominal, which no training "
+              "seed changes, ran once per instance: its CI resamples instances). "
+              "Collision-free instances: the mean over seeds of the per-seed counts (per seed "
+              "in parentheses).", "",
+              "Paired changes against Nominal (row − Nominal on the same instance, averaged "
+              "over seeds and instances; 95% paired two-way bootstrap CI resampling training "
+              "seeds and instances) and the paired contingency table of successes "
+              "(Nominal × row), summed over training seeds (each cell counts seed × "
+              "instance pairs; per seed in the JSON):", "",
+              "| Method | Seeds × instances | Δ task success | Δ hard-frame ratio "
+              "| both succeed | only Nominal | only row | both fail |",
+              "|---|---|---|---|---|---|---|---|"]
     for method, m in result["methods"].items():
         if "contingency_vs_nominal" not in m:
             continue
         c = m["contingency_vs_nominal"]
         lines.append(
-            f"| {row_title(method)} | {m['task_success_change']:+.3f} "
+            f"| {row_title(method)} | {m.get('n_seeds', 1)} × {m.get('n_episodes', n)} "
+            f"| {m['task_success_change']:+.3f} "
             f"{_ci(m['task_success_change_ci'])} | {m['hard_frame_ratio_change']:+.3f} "
             f"{_ci(m['hard_frame_ratio_change_ci'])} | {c['both_succeed']} | "
             f"{c['only_nominal']} | {c['only_other']} | {c['both_fail']} |")
     if result.get("rescue_instance") is not None:
-        lines += ["", f"Rescue episode (Figs. 5.6/5.7): instance {result['rescue_instance']}."]
+        lines += ["", f"Rescue episode (Figs. 5.6/5.7): instance {result['rescue_instance']}, "
+                  f"training seed {result.get('rescue_training_seed', seeds[0])}."]
     lines += ["", f"Command: `{result.get('command', '?')}`  ",
               f"Commit: `{result.get('git_commit', '?')}` · wall clock "
               f"{result.get('wall_clock_seconds', '?')} s · {result.get('machine', {})}", ""]

@@ -115,7 +115,7 @@ def run_reproduce(stage: ReproduceStage, say: Any = None) -> dict[str, Any]:
             training_seeds=stage.training_seeds, progress=stage.progress))
     if task == presets.METAWORLD:  # calibration, Recovery RL, paired + official protocols
         evaluation = reproduce_protocols(task, run_dir, stage.results_dir,
-                                         stage.training_seeds[0], stage.recovery_rl_steps,
+                                         stage.training_seeds, stage.recovery_rl_steps,
                                          stage.progress, timed)
     else:
         evaluation = timed("evaluate", pipeline.run_evaluate, dataclasses.replace(
@@ -136,24 +136,29 @@ def run_reproduce(stage: ReproduceStage, say: Any = None) -> dict[str, Any]:
     return summary
 
 
-def reproduce_protocols(task_name: str, run_dir: Path, results_dir: Path, training_seed: int,
-                        recovery_rl_steps: int | None, progress: bool,
-                        timed: Any) -> dict[str, Any]:
-    """The Meta-World part of ``guardrl reproduce``: threshold calibration, Recovery RL
-    (skipped when trained), the paired and official protocols, the agreement table."""
+def reproduce_protocols(task_name: str, run_dir: Path, results_dir: Path,
+                        training_seeds: tuple[int, ...], recovery_rl_steps: int | None,
+                        progress: bool, timed: Any) -> dict[str, Any]:
+    """The Meta-World part of ``guardrl reproduce``: threshold calibration, Recovery RL for
+    every training seed (each skipped when ``recovery_rl/seed<k>/summary.json`` exists), the
+    paired and official protocols over all ``training_seeds``, the agreement table."""
+    if not training_seeds:
+        raise ConfigError("the Meta-World protocols need at least one training seed")
     out = Path(results_dir) / task_name
     if not (out / "threshold_calibration.json").is_file():
         timed("calibrate-thresholds", run_calibrate, dataclasses.replace(
             presets.calibration_stage(task_name), results_dir=results_dir, progress=progress))
     rrl = presets.recovery_rl_stage(task_name)
-    config = dataclasses.replace(rrl.recovery_rl, seed=training_seed, **(
-        {} if recovery_rl_steps is None else {"total_steps": recovery_rl_steps}))
-    summary = Path(run_dir) / "recovery_rl" / f"seed{training_seed}" / "summary.json"
-    if not summary.is_file():
-        timed("train-recovery-rl", run_train_recovery_rl, dataclasses.replace(
+    for seed in training_seeds:
+        summary = Path(run_dir) / "recovery_rl" / f"seed{seed}" / "summary.json"
+        if summary.is_file():
+            continue
+        config = dataclasses.replace(rrl.recovery_rl, seed=seed, **(
+            {} if recovery_rl_steps is None else {"total_steps": recovery_rl_steps}))
+        timed(f"train-recovery-rl seed {seed}", run_train_recovery_rl, dataclasses.replace(
             rrl, run_dir=run_dir, recovery_rl=config, progress=progress))
     base = dataclasses.replace(presets.paired_stage(task_name), run_dir=run_dir,
-                               results_dir=results_dir, training_seed=training_seed,
+                               results_dir=results_dir, training_seeds=tuple(training_seeds),
                                progress=progress)
     evaluation = timed("evaluate-paired", run_paired, base)
     timed("evaluate-mt1-official", run_paired,

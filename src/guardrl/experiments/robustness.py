@@ -1,5 +1,5 @@
-"""``guardrl robustness TASK``: Nominal vs Guardrail under every fault condition and
-compromised nominal
+"""``guardrl robustness TASK``: Nominal vs Guardrail (and the guard with each sensing option
+of :mod:`guardrl.runtime.sensing`) under every fault condition and compromised nominal
 (the conditions themselves are in :mod:`guardrl.evaluation.faults`)."""
 
 from __future__ import annotations
@@ -27,9 +27,10 @@ from guardrl.io import atomic_write_json
 def run_robustness(task_name: str, run_dir: Path, training_seed: int = 0, episodes: int = 100,
                    levels: RobustnessLevels | None = None,
                    progress: bool = True) -> dict[str, Any]:
-    """Unguarded nominal and guardrail under every fault and compromised nominal.
+    """Unguarded nominal and guardrail under every fault and compromised nominal, and the
+    sensing-option rows where :meth:`RobustnessLevels.options` runs them.
 
-    Both methods run on the same :func:`~guardrl.seeds.eval_seeds` seeds per condition.
+    Every method runs on the same :func:`~guardrl.seeds.eval_seeds` seeds per condition.
     ``run_dir`` holds ``nominal/actor.pt`` (any nominal kind), ``critic/critic.pt`` and
     ``online/seed<training_seed>/``. Compromised conditions carry ``hard_frame_ratio_ratio``
     = guarded / unguarded hard-frame ratio (None where the unguarded one is 0).
@@ -43,7 +44,7 @@ def run_robustness(task_name: str, run_dir: Path, training_seed: int = 0, episod
     from guardrl.seeds import eval_seeds
     from guardrl.tasks import make_task
 
-    levels = levels if levels is not None else RobustnessLevels()
+    levels = levels if levels is not None else RobustnessLevels.for_task(task_name)
     if episodes < 1:
         raise ConfigError(f"episodes must be ≥ 1, got {episodes}")
     commit = git_commit()
@@ -72,14 +73,21 @@ def run_robustness(task_name: str, run_dir: Path, training_seed: int = 0, episod
     for name, fault, level, faults, kind in levels.conditions():
         methods: dict[str, dict[str, float]] = {}
         for method in levels.methods:
+            options = levels.options(method, fault, faults)
+            if options is None:
+                continue
+            overrides, stamped = options
+
             def make_policy(env: Any, method: str = method, faults: FaultConfig = faults,
-                            kind: str | None = kind) -> Any:
+                            kind: str | None = kind, overrides: dict[str, Any] = overrides,
+                            stamped: bool = stamped) -> Any:
                 nominal = base_nominal(env, kind)
                 if method == "nominal":
                     return FaultyNominal(nominal, faults, low, high)
                 guard = load_guard(task.name, online_dir(run_dir, training_seed),
-                                   run_dir / "critic" / "critic.pt", "guardrail", low, high)
-                return FaultyGuardedPolicy(task, env, nominal, guard, faults)
+                                   run_dir / "critic" / "critic.pt", "guardrail", low, high,
+                                   deploy={"guard": overrides} if overrides else None)
+                return FaultyGuardedPolicy(task, env, nominal, guard, faults, stamped=stamped)
 
             summary, ran = evaluate_policy(task, make_policy, seeds, progress=progress)
             # one training seed: the interval resamples the episodes
@@ -106,7 +114,7 @@ def run_robustness_stage(stage: RobustnessStage) -> dict[str, Any]:
     git_commit()
     clock = Stopwatch()
     result = run_robustness(stage.task, Path(stage.run_dir), stage.training_seed,
-                            stage.episodes, RobustnessLevels(), stage.progress)
+                            stage.episodes, RobustnessLevels.for_task(stage.task), stage.progress)
     result = {**result_header(clock.seconds), **result}
     out = Path(stage.results_dir) / stage.task
     atomic_write_json(out / "robustness.json", result)

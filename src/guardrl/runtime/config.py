@@ -112,6 +112,18 @@ class GuardConfig:
     :attr:`Decision.invalid_reason`. :meth:`Guardrail.decide_batch` applies the same
     policy row by row (arrays of the wrong shape always raise)."""
 
+    observation_latency: int = 0
+    """Known observation latency k in control steps (``docs/robustness.md#delay-aware-guarding``,
+    not in the thesis): the geometry shown was measured k steps ago, and the guard moves it
+    on to the present with the task's forward model and its own last k executed actions
+    (:mod:`guardrl.runtime.sensing`). An observation stamped older than k steps fails closed
+    with :attr:`on_invalid`. 0 (the thesis): decide on what is shown."""
+    clearance_noise: float = 0.0
+    """Noise level σ (metres, task units) of the clearance sensor
+    (``docs/robustness.md#noise-aware-guarding``, not in the thesis): > 0 filters the
+    clearance and obstacle normal with the forward model and makes the Recovery entry and
+    release read a lower confidence bound (:mod:`guardrl.runtime.sensing`). 0: off."""
+
     def __post_init__(self) -> None:
         self.validate()
 
@@ -167,6 +179,8 @@ class GuardConfig:
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"GuardConfig.{name} must be a bool, got {getattr(self, name)!r}")
         _cfg_int("seed", self.seed, minimum=0)
+        _cfg_int("observation_latency", self.observation_latency, minimum=0)
+        _cfg_float("clearance_noise", self.clearance_noise, low=0.0)
         if not isinstance(self.on_invalid, str) or self.on_invalid not in _ON_INVALID:
             raise ConfigError(
                 f"GuardConfig.on_invalid must be one of {', '.join(map(repr, _ON_INVALID))}, "

@@ -387,6 +387,17 @@ class Guardrail:
         decision.seconds = time.perf_counter() - t0
         return action, decision
 
+    def fail_safe(self, features: np.ndarray | Sequence[float],
+                  nominal_action: np.ndarray | Sequence[float],
+                  reason: str) -> tuple[np.ndarray, Decision]:
+        """The :attr:`GuardConfig.on_invalid` decision for input the caller has rejected
+        (e.g. a stale observation, :mod:`guardrl.runtime.sensing`): tier ``invalid`` with
+        ``reason``, the lock untouched; with ``"raise"``, :class:`InvalidInputError`."""
+        if self.config.on_invalid == "raise":
+            raise InvalidInputError(reason)
+        return self._decide_invalid(np.asarray(features), np.asarray(nominal_action), reason,
+                                    time.perf_counter())
+
     def _validate_one(self, phi: np.ndarray, nom: np.ndarray, clearance: object,
                       approach_speed: object) -> tuple[float, float]:
         """The input checks of one state (raises :class:`InvalidInputError` saying what was

@@ -25,6 +25,7 @@ from guardrl.runtime.audit import DecisionLog
 from guardrl.runtime.bundle import FeatureSpec
 from guardrl.runtime.guard import Guardrail
 from guardrl.runtime.records import Decision, Tier
+from guardrl.runtime.sensing import Sensing, StaleObservationError, sensing_for
 from guardrl.runtime.step import guarded_step
 
 if TYPE_CHECKING:
@@ -84,6 +85,13 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
     ``DecisionLog(path, append=True)`` to continue one). Read it back with
     ``guardrl inspect LOG``.
 
+    A guard whose config sets ``observation_latency`` or ``clearance_noise`` decides on the
+    estimate of the present geometry (:mod:`guardrl.runtime.sensing`). ``stamp_key`` names
+    the ``info`` entry in which the env reports the step (from 0 at the reset) each
+    observation was measured at; with it, an observation older than the guard's known
+    latency gets the ``on_invalid`` fail-safe (tier ``invalid``) or, with ``"raise"``,
+    :class:`~guardrl.runtime.sensing.StaleObservationError`.
+
     ``reset(seed=s)`` also releases the Recovery lock and reseeds the guard's candidate
     generator from :func:`episode_guard_seed`, so a seeded episode replays exactly;
     ``reset()`` without a seed only releases the lock.
@@ -131,12 +139,13 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
         record_latency: bool = True,
         log: str | os.PathLike[str] | DecisionLog | None = None,
         env_index: int = 0,
+        stamp_key: str | None = None,
     ) -> None:
         # env.spec records these, so gymnasium can rebuild the wrapper (it then shares a
         # guard object passed here; pass a bundle path for an independent guard)
         gym.utils.RecordConstructorArgs.__init__(self, guard=guard, task=task,
                                                  record_latency=record_latency, log=log,
-                                                 env_index=env_index)
+                                                 env_index=env_index, stamp_key=stamp_key)
         gym.ActionWrapper.__init__(self, env)
         if isinstance(guard, str | os.PathLike):
             from guardrl.runtime.bundle import load
@@ -197,6 +206,16 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
         self._episode = -1
         self._step = 0
         self._clearance = self._approach = math.nan
+        if stamp_key is not None and not isinstance(stamp_key, str):
+            raise TypeError(f"GuardedEnv: stamp_key must be an info key (str), got {stamp_key!r}")
+        self.stamp_key = stamp_key
+        """The ``info`` key holding the step (from 0 at the reset) each observation was
+        measured at (None: observations carry no stamp)."""
+        self._stamp: int | None = None
+        self.sensing: Sensing | None = sensing_for(task, guard.config, stamp_key is not None)
+        """The delay/noise-aware estimate of the present geometry
+        (:mod:`guardrl.runtime.sensing`; None when the guard's config sets neither option
+        and observations carry no stamp)."""
 
     # -- gymnasium API -----------------------------------------------------------------
     def reset(
@@ -211,7 +230,9 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
         self._started = True
         self._episode += 1
         self._step = 0
-        self._observe(obs, None)
+        if self.sensing is not None:
+            self.sensing.reset()
+        self._observe(obs, None, info)
         return obs, info
 
     def action(self, action: np.ndarray) -> np.ndarray:
@@ -232,7 +253,7 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
         obs, reward, terminated, truncated, info = self.env.step(executed)
         info = dict(info)
         info["guardrail"] = report
-        self._observe(obs, executed)
+        self._observe(obs, executed, info)
         return obs, reward, terminated, truncated, info
 
     def close(self) -> None:
@@ -247,8 +268,11 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
             super().close()
 
     # -- internals ---------------------------------------------------------------------
-    def _observe(self, obs: Any, executed: np.ndarray | None) -> None:
-        """Geometry of the state the next decision is taken in."""
+    def _observe(self, obs: Any, executed: np.ndarray | None, info: dict[str, Any]) -> None:
+        """Geometry of the state the next decision is taken in (and its stamp)."""
+        if self.stamp_key is not None:
+            stamp = info.get(self.stamp_key)
+            self._stamp = None if stamp is None else int(stamp)
         try:
             self._geometry = self.task.geometry(self.env, obs, executed)
             self._obs_error = ""
@@ -263,6 +287,26 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
                 f"({type(exc).__name__}: {exc}); build the env with task.make_env()"
             ) from exc
 
+    def _sensed_step(self, geometry: Geometry, nominal: Any) -> tuple[np.ndarray, Decision,
+                                                                      float, float]:
+        """The guarded step on the sensing estimate of the present geometry; a stale stamped
+        observation gets the ``on_invalid`` fail-safe (or raises with ``"raise"``)."""
+        sensing = self.sensing
+        assert sensing is not None
+        try:
+            seen, phi = sensing.observe(geometry, self._stamp)
+        except StaleObservationError as exc:
+            if self.guard.config.on_invalid == "raise":
+                raise
+            executed, decision = self.guard.fail_safe(self.task.features(geometry), nominal,
+                                                      str(exc))
+            clearance = approach = math.nan
+        else:
+            executed, decision, clearance, approach = guarded_step(self.task, self.guard, seen,
+                                                                   nominal, features=phi)
+        sensing.record(executed)
+        return executed, decision, clearance, approach
+
     def _decide(self, nominal: Any) -> tuple[np.ndarray, Decision, dict[str, Any]]:
         if not self._started:
             raise ResetNeeded("GuardedEnv: call reset() before step()")
@@ -272,9 +316,11 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
             executed, decision = self.guard.decide(nan, nominal, math.nan, math.nan)
             decision.invalid_reason = self._obs_error
             clearance = approach = math.nan
-        else:
+        elif self.sensing is None:
             executed, decision, clearance, approach = guarded_step(self.task, self.guard,
                                                                    geometry, nominal)
+        else:
+            executed, decision, clearance, approach = self._sensed_step(geometry, nominal)
         self.last_decision = decision
         self._clearance, self._approach = float(clearance), float(approach)
         executed = np.asarray(executed, dtype=self._dtype)

@@ -73,6 +73,21 @@ class Task(abc.ABC):
     """Size A of the env's action (the guard's action box is read from the env itself)."""
     thresholds: SafetyThresholds
     max_episode_steps: int
+    control_dt: float = 0.0
+    """Δt of one env step in seconds (the time unit of :attr:`Geometry.velocity`)."""
+    motion_lag: float = 0.0
+    """α of the arms' forward model (:meth:`predict_motion`): the share of last step's
+    displacement that carries over."""
+    motion_gain: float = 1.0
+    """β of the arms' forward model: the share of the commanded displacement realised."""
+    sensing_gain: float = 0.35
+    """K of the noise-aware clearance filter (:mod:`guardrl.runtime.sensing`): the weight of
+    a new measurement against the forward model's prediction."""
+    sensing_filters_away: bool = True
+    """Whether the noise-aware filter also smooths ĝ (else ĝ is used as measured)."""
+    velocity_is_commanded: bool = False
+    """The geometry's motion v is the executed action's commanded velocity (Meta-World,
+    Sec. 4.5.1), not a measured one."""
 
     @property
     def feature_dim(self) -> int:
@@ -142,6 +157,62 @@ class Task(abc.ABC):
             return approach_speed
         out = np.maximum(approach_speed, -np.sum(velocity * g, axis=-1))
         return float(out) if out.ndim == 0 else out
+
+    def predict_motion(self, velocity: np.ndarray, actions: np.ndarray,
+                       before: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The forward model of delay- and noise-aware sensing (:mod:`guardrl.runtime.sensing`):
+        (Δx, v') for executing ``actions`` (n, A) in order from a state whose motion is
+        ``velocity`` (the units of :attr:`Geometry.velocity`): the displacement of the agent's
+        safety point over the n steps and its motion after the last one.
+
+        The default is the arms' model: an action commands the displacement
+        c = v_cmd(a)·Δt (:meth:`commanded_velocity`, :attr:`control_dt`), and the controller
+        realises it with a first-order lag, d_i = α·d_(i−1) + β·c_i per step
+        (:attr:`motion_lag` α, :attr:`motion_gain` β, identified on the simulator), starting
+        from d_0 = v·Δt, or, with a lag and ``before`` (the actions executed before the
+        measured state, oldest first), from d_0 replayed through the same lag from rest;
+        Δx = Σ d_i. v' is d_n / Δt, or v_cmd(a_n) where the task's
+        geometry reports the commanded motion (:attr:`velocity_is_commanded`). With n = 0,
+        Δx = 0 and v' = ``velocity``. Tasks whose actions are not displacements (PointMaze's
+        forces) override it."""
+        actions = np.asarray(actions, dtype=np.float64)
+        velocity = np.asarray(velocity, dtype=np.float64)
+        if len(actions) == 0:
+            return np.zeros_like(velocity), velocity.copy()
+        commanded = self.commanded_velocity(actions)
+        if commanded is None:
+            raise NotImplementedError(f"{type(self).__name__} has no forward model")
+        dt, lag, gain = self.control_dt, self.motion_lag, self.motion_gain
+        step = velocity * dt
+        if lag > 0 and before is not None and len(before):
+            past = self.commanded_velocity(np.asarray(before, dtype=np.float64))
+            step = np.zeros_like(step)
+            for command in past if past is not None else ():
+                step = lag * step + gain * dt * command
+        total = np.zeros_like(step)
+        for command in commanded:
+            step = lag * step + gain * dt * command
+            total += step
+        return total, (commanded[-1].copy() if self.velocity_is_commanded else step / dt)
+
+    def predict_geometry(self, geometry: Geometry, actions: np.ndarray,
+                         before: np.ndarray | None = None) -> Geometry:
+        """``geometry`` moved on by executing ``actions`` (n, A): the state n steps later as
+        the forward model :meth:`predict_motion` predicts it.
+
+        d_obs' = d_obs + ĝᵀΔx: the signed distance to the nearest face changes by the
+        displacement's component along its normal ĝ, exactly while the same planar face
+        stays nearest and the nearest point moves with the safety point (to first order
+        otherwise, e.g. round a corner). ``before``: see :meth:`predict_motion`. ĝ is
+        kept; v' and v_app' = v'ᵀ(−ĝ) come from the forward model; d_goal is kept (context,
+        not a safety signal)."""
+        if len(actions) == 0:
+            return geometry
+        displacement, velocity = self.predict_motion(geometry.velocity, actions, before)
+        away = np.asarray(geometry.away, dtype=np.float64)
+        return Geometry(clearance=float(geometry.clearance + away @ displacement), away=away,
+                        velocity=velocity, approach_speed=float(-velocity @ away),
+                        goal_distance=geometry.goal_distance)
 
     def hard(self, geometry: Geometry) -> bool:
         """c_hard of a state (Eq. 4.2)."""

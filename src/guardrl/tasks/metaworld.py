@@ -311,6 +311,16 @@ class MetaWorldPickPlaceWallTask(Task):
     max_episode_steps = 150
     action_dim = 4
     """Mocap displacement xyz and the gripper, [-1, 1]⁴."""
+    control_dt = STEP_SECONDS
+    motion_lag = 0.90
+    motion_gain = 0.097
+    """The hand follows the mocap target with a lag: d_i = 0.90·d_(i−1) + 0.097·c_i
+    (least squares on the simulator, ``tests/test_sensing.py``)."""
+    velocity_is_commanded = True
+    sensing_gain = 0.6
+    sensing_filters_away = False
+    """Both chosen on the selection pool (``scripts/sensing_select.py``): the forward model
+    errs near the wall, so a measurement gets more weight and ĝ is not smoothed."""
 
     def __init__(self, train_pool_size: int = 500, eval_pool_size: int = PAIRED_INSTANCES) -> None:
         self.train_pool_size, self.eval_pool_size = train_pool_size, eval_pool_size

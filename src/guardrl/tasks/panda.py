@@ -445,6 +445,12 @@ class PandaReachObstacleTask(Task):
     max_episode_steps = MAX_EPISODE_STEPS
     action_dim = 3
     """End-effector displacement (gripper blocked)."""
+    control_dt = CONTROL_DT
+    motion_gain = 0.73
+    """The IK controller realises about 73% of a commanded displacement within the step and
+    nothing carries over (least squares on the simulator, ``tests/test_sensing.py``)."""
+    sensing_gain = 0.2
+    """Chosen on the selection pool (``scripts/sensing_select.py``)."""
     observation_dim = 15
     """Size of the flat observation the nominal and the adapter read."""
     plate_half_extents = PLATE_HALF_EXTENTS

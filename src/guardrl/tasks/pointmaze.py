@@ -25,6 +25,46 @@ from guardrl.tasks.base import Geometry, SafetyThresholds, Task
 BALL_RADIUS = 0.1
 """Radius of the PointMaze ball (its MuJoCo sphere geom)."""
 
+# --- Point-mass dynamics (the forward model of PointMazeTask.predict_motion) --------------
+# Read from gymnasium-robotics' PointMaze (envs/maze/point.py, envs/assets/point/point.xml)
+# and checked against the simulator: away from walls the model reproduces MuJoCo's
+# positions and velocities to ~1e-15 (tests/test_forward_model_pointmaze.py).
+
+POINT_MASS = 4.0 / 3.0 * np.pi * BALL_RADIUS**3 * 1000.0
+"""Mass of the ball, 4.18879: point.xml has ``inertiafromgeom="true"`` and the sphere geom of
+radius 0.1 the default ``density="1000"`` (MuJoCo's ``body_mass`` reads the same)."""
+POINT_DAMPING = 1.0
+"""Viscous damping of each slide joint ``ball_x``/``ball_y`` (point.xml ``<joint damping="1">``
+default), N·s/unit."""
+POINT_GEAR = 100.0
+"""Actuator gear of ``motor_x``/``motor_y`` (point.xml): an action a ∈ [-1, 1] is a force
+100·a on the ball (MuJoCo clamps it to ``ctrlrange="-1 1"``, as ``PointEnv.step`` does)."""
+POINT_TIMESTEP = 0.01
+"""MuJoCo ``<option timestep="0.01" integrator="Euler">`` (point.xml), seconds."""
+POINT_FRAME_SKIP = 1
+"""MuJoCo substeps per env step (``PointEnv(frame_skip=1)`` in point.py)."""
+POINT_VELOCITY_LIMIT = 5.0
+"""``PointEnv._clip_velocity``: each step clips qvel to [-5, 5] *before* simulating (so the
+velocity an observation reports may exceed it by one step's gain)."""
+CONTROL_DT = POINT_TIMESTEP * POINT_FRAME_SKIP
+"""Δt of one env step, 0.01 s (the observation's velocity is qvel, in units/s)."""
+
+_ALPHA = POINT_MASS / (POINT_MASS + POINT_TIMESTEP * POINT_DAMPING)
+"""One MuJoCo substep's velocity decay: the Euler integrator treats joint damping implicitly,
+(m + h·d)·v⁺ = m·v + h·gear·a, so v⁺ = α·v + β·a with α = m/(m + h·d) ≈ 0.997618."""
+_BETA = POINT_TIMESTEP * POINT_GEAR / (POINT_MASS + POINT_TIMESTEP * POINT_DAMPING)
+"""One substep's force gain β = h·gear/(m + h·d) ≈ 0.238164 (units/s per unit action)."""
+_STEP_VELOCITY = _ALPHA**POINT_FRAME_SKIP
+"""A of one env step, v' = A·v + B·a (frame_skip substeps, the action held)."""
+_STEP_FORCE = _BETA * sum(_ALPHA**j for j in range(POINT_FRAME_SKIP))
+"""B of one env step."""
+_STEP_DISP_VELOCITY = POINT_TIMESTEP * sum(_ALPHA**j for j in range(1, POINT_FRAME_SKIP + 1))
+"""C of one env step, Δx = C·v + D·a: semi-implicit Euler moves by h·v⁺ each substep."""
+_STEP_DISP_FORCE = POINT_TIMESTEP * _BETA * sum(
+    sum(_ALPHA**i for i in range(j)) for j in range(1, POINT_FRAME_SKIP + 1)
+)
+"""D of one env step (with frame_skip = 1, C = h·α, D = h·β, i.e. Δx = h·v')."""
+
 _ENV_IDS = {"medium": "PointMaze_MediumDense-v3", "large": "PointMaze_LargeDense-v3"}
 _EPISODE_STEPS = {"medium": 600, "large": 900}
 _MIN_SPEED = 1e-6
@@ -198,6 +238,8 @@ class PointMazeTask(Task):
     """Force on the ball, [-1, 1]²."""
     reset_strata = (0.3, 0.4, 0.3)
     """Large-maze reset strategy: near/medium/far start–goal path-length terciles, 3:4:3."""
+    control_dt = CONTROL_DT
+    """One env step, 0.01 s (timestep 0.01 × frame_skip 1); velocities are in units/s."""
 
     def __init__(self, size: Literal["medium", "large"]) -> None:
         if size not in _ENV_IDS:
@@ -279,6 +321,41 @@ class PointMazeTask(Task):
             approach_speed=float(-velocity @ away),
             goal_distance=goal_distance,
         )
+
+    def predict_motion(self, velocity: np.ndarray, actions: np.ndarray,
+                       before: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The ball's point-mass dynamics away from walls (the base class's contract: Δx over
+        the n actions (n, 2) and the velocity v' after the last; n = 0 gives (0, v); the
+        measured velocity is the full state, so ``before`` is not needed).
+
+        Per env step, as ``PointEnv.step`` and MuJoCo's Euler integrator do it: the velocity
+        is clipped to ±:data:`POINT_VELOCITY_LIMIT` and the action to [-1, 1], then
+        v' = A·v + B·a and Δx = C·v + D·a (:data:`POINT_FRAME_SKIP` substeps of implicit-damping
+        semi-implicit Euler in closed form; with frame_skip = 1, v' = α·v + β·a and Δx = Δt·v').
+        Wall contacts are not modelled: near a wall the true motion is the model's, stopped.
+        Plain Python floats: no array allocated beyond the two (2,) outputs."""
+        actions = np.asarray(actions, dtype=np.float64)
+        velocity = np.asarray(velocity, dtype=np.float64)
+        if len(actions) == 0:
+            return np.zeros_like(velocity), velocity.copy()
+        if actions.ndim != 2 or actions.shape[1] != 2 or velocity.shape != (2,):
+            raise ValueError(
+                f"predict_motion: expected velocity (2,) and actions (n, 2), got "
+                f"{velocity.shape} and {actions.shape}"
+            )
+        limit = POINT_VELOCITY_LIMIT
+        vx, vy = float(velocity[0]), float(velocity[1])
+        dx = dy = 0.0
+        for ax, ay in actions.tolist():
+            vx = min(max(vx, -limit), limit)
+            vy = min(max(vy, -limit), limit)
+            ax = min(max(ax, -1.0), 1.0)
+            ay = min(max(ay, -1.0), 1.0)
+            dx += _STEP_DISP_VELOCITY * vx + _STEP_DISP_FORCE * ax
+            dy += _STEP_DISP_VELOCITY * vy + _STEP_DISP_FORCE * ay
+            vx = _STEP_VELOCITY * vx + _STEP_FORCE * ax
+            vy = _STEP_VELOCITY * vy + _STEP_FORCE * ay
+        return np.array([dx, dy]), np.array([vx, vy])
 
     def features(self, geometry: Geometry) -> np.ndarray:
         """φ(s); d_wall,norm = min(d_obs / R, 1): the clearance in units of the active range,
