@@ -98,14 +98,14 @@ bench-latency: $(STAMP)
 
 # Meta-World pick-place-wall (docs/results/metaworld-pick-place-wall.md): every stage of `guardrl reproduce` (skipping
 # those done): dataset, BC nominal (results/.../nominal.json), offline critic, threshold
-# calibration (Appendix A), online guardrail (one training seed, as the thesis), Recovery RL,
+# calibration (Appendix A), online guardrail (three training seeds; the thesis has one), Recovery RL,
 # the paired K = 150 protocol (paired.json, Figs. 5.6/5.7) and the official MT1 protocol
 # (mt1_official.json), their agreement (protocol_agreement.json). MW_ONLINE_STEPS and
 # MW_RECOVERY_RL_STEPS default to 40,000 and 20,000 (Table B.6: 200,000; ~35 steps/s here).
 MW_ONLINE_STEPS ?= 40000
 MW_RECOVERY_RL_STEPS ?= 20000
 bench-metaworld: $(STAMP)
-	OMP_NUM_THREADS=1 $(BIN)/guardrl reproduce metaworld-pick-place-wall --training-seeds 0 \
+	OMP_NUM_THREADS=1 $(BIN)/guardrl reproduce metaworld-pick-place-wall --training-seeds 0 1 2 \
 		--online-steps $(MW_ONLINE_STEPS) --recovery-rl-steps $(MW_RECOVERY_RL_STEPS) --no-progress
 
 # Panda reach-obstacle (docs/results/panda-reach-obstacle.md): every stage of `guardrl reproduce` (skipping those

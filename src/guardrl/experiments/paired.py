@@ -81,7 +81,7 @@ class PairedStage:
     """Run folder with nominal/, critic/, online/seed<k>/ and recovery_rl/seed<k>/."""
     protocol: str = "paired"
     """``paired`` (snapshot/restore, K instances) or ``mt1_official`` (the 50 MT1 tasks)."""
-    training_seeds: tuple[int, ...] = (0,)
+    training_seeds: tuple[int, ...] = (0, 1, 2)
     """Trained guards / Recovery RL models to evaluate (``online/seed<k>/``,
     ``recovery_rl/seed<k>/``), each on the same instances; the rescue figures use the first."""
     instances: int = 150

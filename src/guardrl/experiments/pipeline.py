@@ -295,7 +295,9 @@ def run_evaluate(stage: EvaluateStage) -> dict[str, Any]:
     env = task.make_env()
     low, high = box_bounds(env)
     env.close()
-    seeds = eval_seeds(stage.episodes)
+    seeds = (eval_seeds if stage.pool == "evaluation" else selection_seeds)(stage.episodes)
+    if stage.pool == "selection":  # never over a held-out result
+        name = f"{name}_selection"
     per_seed: dict[str, list[dict[str, float]]] = {m: [] for m in stage.methods}
     per_episode: dict[str, list[Any]] = {m: [] for m in stage.methods}
     traces: dict[str, list[list[dict[str, Any]]]] = {}
@@ -335,7 +337,8 @@ def run_evaluate(stage: EvaluateStage) -> dict[str, Any]:
     methods = {m: summarize_with_cis(rows, per_episode[m]) for m, rows in per_seed.items()}
     result = {**result_header(clock.seconds), "task": task.name, "protocol": stage.protocol,
               "training_seeds": list(stage.training_seeds), "episodes": stage.episodes,
-              "seeds": [seeds[0], seeds[-1]], "nominal": make_nominal.source,
+              "seeds": [seeds[0], seeds[-1]], "pool": stage.pool,
+              "nominal": make_nominal.source,
               "methods": methods, "interval": INTERVAL, "per_seed": per_seed,
               "per_episode": per_episode}
     out = Path(stage.results_dir) / task.name if stage.results_dir else run_dir / "evaluation"

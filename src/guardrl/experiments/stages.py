@@ -135,10 +135,16 @@ class EvaluateStage:
     The results file is then ``<protocol>_<file stem>.json``."""
     nominal_algo: str | None = None
     """Algorithm of a ``.zip`` nominal (SAC, TD3, DDPG, PPO, A2C); None: read from the zip."""
+    pool: str = "evaluation"
+    """Episode seeds: ``evaluation`` (the held-out seeds every result reports) or
+    ``selection`` (the selection pool, for choosing a setting before it is reported)."""
     progress: bool = True
     """Show progress bars."""
 
     def __post_init__(self) -> None:
+        if self.pool not in ("evaluation", "selection"):
+            raise ConfigError(f"evaluate: pool must be 'evaluation' or 'selection', got "
+                              f"{self.pool!r}")
         if self.nominal_algo is not None and (
                 self.nominal is None or Path(self.nominal).suffix != ".zip"):
             raise ConfigError("evaluate: nominal_algo names the algorithm of a "
@@ -171,9 +177,14 @@ HANDOVER_STEPS = 20
 guards) 5 / 10 / 20 steps gave 5 / 5 / 4 episodes with more than 3 Recovery entries,
 against 12 without (``scripts/tier_funnel.py compare ... --suite handover``)."""
 
+LONG_LOCK = "_lock20"
+"""Row suffix: deploy with a Recovery lock of at most 20 steps (``recovery_max_lock``), the
+last bound behind the release rule (PointMaze's preset has 8)."""
+
 ROW_DEPLOYS: dict[str, dict[str, dict[str, Any]]] = {
     EXIT_RELEASE: {"guard": {"recovery_release": "exit"}},
     HANDOVER: {"guard": {"recovery_handover": HANDOVER_STEPS}},
+    LONG_LOCK: {"guard": {"recovery_max_lock": 20}},
 }
 """Row-name suffixes that deploy a trained guard with config overrides (one ablation each)."""
 
