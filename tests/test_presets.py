@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from guardrl.errors import UnknownTaskError
@@ -48,3 +50,15 @@ def test_row_names_name_their_ablation() -> None:
                             "recovery": {"scale": 1.0}}, exit_release)
     assert merged == {"guard": {"hinge_ratio": 0.5, "recovery_release": "exit"},
                       "recovery": {"scale": 1.0}}
+
+
+def test_long_lock_rows_and_the_selection_pool() -> None:
+    from guardrl.errors import ConfigError
+    from guardrl.experiments.stages import EvaluateStage, split_method
+
+    assert split_method("guardrail_handover_lock20") == (
+        "guardrail", True, {"guard": {"recovery_handover": 20, "recovery_max_lock": 20}})
+    assert EvaluateStage(task="pointmaze-medium", run_dir=Path("runs"),
+                         pool="selection").pool == "selection"
+    with pytest.raises(ConfigError, match="pool"):
+        EvaluateStage(task="pointmaze-medium", run_dir=Path("runs"), pool="test")
