@@ -45,6 +45,8 @@ def main() -> None:
     parser.add_argument("--margins", type=float, nargs="+", default=[0.0, 1.0, 2.0])
     parser.add_argument("--away", nargs="+", choices=("filter", "raw"), default=["filter"],
                         help="filter ĝ with the clearance, or use it as measured")
+    parser.add_argument("--adaptive", nargs="+", choices=("off", "on"), default=["off"],
+                        help="grow the margin with the noise level the innovations show")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
     task, env, low, high, _ = open_run(args)
@@ -54,8 +56,8 @@ def main() -> None:
     seeds = [args.seed_base + i for i in range(args.episodes)]
     rows: list[dict[str, Any]] = []
 
-    def run(sigma: float, gain: float | None, margin: float, away: str = "filter"
-            ) -> dict[str, Any]:
+    def run(sigma: float, gain: float | None, margin: float, away: str = "filter",
+            adaptive: str = "off") -> dict[str, Any]:
         spec = sigma if args.spec is None else args.spec
 
         def make_policy(env: Any) -> Any:
@@ -65,12 +67,14 @@ def main() -> None:
                                          FaultConfig(geometry_noise=sigma, seed=7))
             if gain is not None:
                 policy.sensing = Sensing(task, noise=spec, gain=gain, margin=margin,
-                                         filter_away=away == "filter")
+                                         filter_away=away == "filter",
+                                         adaptive=adaptive == "on")
             return policy
 
         summary, _ = evaluate_policy(task, make_policy, seeds, progress=False)
         row = {"sigma": sigma, "spec": spec if gain is not None else 0.0, "gain": gain,
-               "margin": margin, "away": away if gain is not None else None, **{k: summary[k] for k in (
+               "margin": margin, "away": away if gain is not None else None,
+               "adaptive": adaptive if gain is not None else None, **{k: summary[k] for k in (
                    "collision_rate", "task_success", "cf_success", "recovery_steps",
                    "hard_frame_ratio")}}
         print(json.dumps(row), flush=True)
@@ -78,10 +82,11 @@ def main() -> None:
 
     for sigma in args.sigma:
         rows.append(run(sigma, None, 0.0))
-        for away in args.away:
-            for gain in args.gains:
-                for margin in args.margins:
-                    rows.append(run(sigma, gain, margin, away))
+        for adaptive in args.adaptive:
+            for away in args.away:
+                for gain in args.gains:
+                    for margin in args.margins:
+                        rows.append(run(sigma, gain, margin, away, adaptive))
     if args.out is not None:
         atomic_write_json(args.out, {"task": task.name, "run_dir": str(args.run_dir),
                                      "training_seed": args.training_seed,

@@ -52,8 +52,10 @@ def _mean_cell(metrics: dict[str, Any], key: str) -> str:
 def interval_note(result: dict[str, Any]) -> str:
     """The line under a table of rates over seeds × episodes: what its brackets mean."""
     reps = result.get("interval", {}).get("reps")
+    episodes = "selection-pool episodes (not held out)" if result.get("pool") == "selection" \
+        else "held-out episodes"
     return ("Brackets: 95% CI of the mean, a two-way bootstrap that resamples training seeds "
-            "and, shared by every drawn seed, the held-out episodes "
+            f"and, shared by every drawn seed, the {episodes} "
             f"({f'{reps:,} resamples, ' if reps else ''}`guardrl.evaluation.aggregate`); "
             "seeds × episodes: the runs behind each row (the nominal, which no training "
             "seed changes, is one run). ± : std over training seeds, for a figure measured "

@@ -54,6 +54,9 @@ NOISE_GAIN = 0.35
 """K of the predictive clearance filter where the task gives none (``Task.sensing_gain``:
 Panda 0.2 and Meta-World 0.6, chosen on their selection pools, see
 ``docs/robustness.md#noise-aware-guarding``)."""
+INNOVATION_RATE = 0.05
+"""λ of the running mean of squared innovations (d_meas − d̂_pred)² behind the adaptive
+margin: about the last 20 steps."""
 LAG_MEMORY = 32
 """Executed actions kept for a lagged forward model's starting motion (Meta-World: the lag
 α = 0.9 forgets 97% of a command in 32 steps)."""
@@ -77,7 +80,7 @@ class Sensing:
 
     def __init__(self, task: Task, latency: int = 0, noise: float = 0.0,
                  gain: float | None = None, margin: float = NOISE_MARGIN,
-                 filter_away: bool | None = None) -> None:
+                 filter_away: bool | None = None, adaptive: bool = False) -> None:
         if gain is None:
             gain = float(getattr(task, "sensing_gain", NOISE_GAIN))
         if filter_away is None:
@@ -101,6 +104,9 @@ class Sensing:
         self._actions = np.zeros((max(self.latency, 1) + 1 + self._memory, task.action_dim))
         self._count = 0
         self._estimate: Geometry | None = None
+        self.adaptive = adaptive
+        """Whether the margin grows with the noise level the innovations show."""
+        self._innovation = self.noise ** 2 * 2.0 / (2.0 - self.gain)
 
     @property
     def steps(self) -> int:
@@ -110,6 +116,7 @@ class Sensing:
     def reset(self) -> None:
         self._count = 0
         self._estimate = None
+        self._innovation = self.noise ** 2 * 2.0 / (2.0 - self.gain)
 
     def record(self, action: np.ndarray) -> None:
         """Remember the executed action (the forward model replays it)."""
@@ -155,8 +162,17 @@ class Sensing:
             return present, self.task.features(present)
         estimate = self._filter(present)
         features = self.task.features(estimate)
-        bound = estimate.clearance - self.margin * self.filtered_sigma
+        bound = estimate.clearance - self.margin * self.sigma_f
         return dataclasses.replace(estimate, clearance=bound), features
+
+    @property
+    def sigma_f(self) -> float:
+        """σ_f of the lower bound: from the told σ, or (``adaptive``) from the larger of it
+        and the noise level the innovations show."""
+        if not self.adaptive:
+            return self.filtered_sigma
+        measured = math.sqrt(max(self._innovation, 0.0) * (2.0 - self.gain) / 2.0)
+        return max(self.noise, measured) * math.sqrt(self.gain / (2.0 - self.gain))
 
     def _filter(self, measured: Geometry) -> Geometry:
         previous = self._estimate
@@ -172,6 +188,8 @@ class Sensing:
             else:
                 away = np.asarray(measured.away, dtype=np.float64)
             velocity = np.asarray(measured.velocity, dtype=np.float64)
+            innovation = measured.clearance - predicted.clearance
+            self._innovation += INNOVATION_RATE * (innovation * innovation - self._innovation)
             estimate = dataclasses.replace(
                 measured, clearance=(1 - k) * predicted.clearance + k * measured.clearance,
                 away=away, approach_speed=float(-velocity @ away))
