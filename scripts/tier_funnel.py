@@ -225,6 +225,13 @@ SUITES: dict[str, list[dict[str, Any]]] = {
         {**_row("Full, hand-over 20, exit 0.07", "guardrail"),
          "deploy": {"guard": {"recovery_handover": 20, "recovery_exit": 0.07}}},
     ],
+    # the settled release (no fixed count) with and without the hand-over, on the arms
+    "handover-settled": [
+        {**_row("Full, settled release", "guardrail"),
+         "deploy": {"guard": {"recovery_release": "settled"}}},
+        {**_row("Full, settled release, hand-over 20", "guardrail"),
+         "deploy": {"guard": {"recovery_release": "settled", "recovery_handover": 20}}},
+    ],
     "handover-calibrated": [  # the same on a preset with calibrate_triggers (PointMaze)
         {**_row("Full, calibrated", "guardrail", calibrated=True), "deploy": {}},
         *({**_row(f"Full, calibrated, hand-over {n}", "guardrail", calibrated=True),
