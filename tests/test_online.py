@@ -3,7 +3,6 @@ artifacts, resumption after an interruption, frozen nominal, variants as switche
 
 from __future__ import annotations
 
-import functools
 import json
 from dataclasses import replace
 from pathlib import Path
@@ -161,9 +160,10 @@ def test_robustness_stage_writes_results_table_and_figure(
     from guardrl.evaluation import faults
 
     # one level per fault (the full grid is tests/test_robustness.py's and the benchmark's)
-    monkeypatch.setattr(faults, "RobustnessLevels", functools.partial(
-        faults.RobustnessLevels, geometry_noise=(0.03,), observation_delay=(2,),
-        action_noise=(0.3,)))
+    small = faults.RobustnessLevels(geometry_noise=(0.03,), observation_delay=(2,),
+                                    action_noise=(0.3,))
+    monkeypatch.setattr(faults.RobustnessLevels, "for_task",
+                        classmethod(lambda cls, name, **overrides: small))
     stage = replace(presets.robustness_stage("pointmaze-medium"), run_dir=tiny_guard_run,
                     results_dir=tmp_path, episodes=1, progress=False)
     out = robustness.run_robustness_stage(stage)

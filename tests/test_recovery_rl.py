@@ -111,7 +111,7 @@ def test_switch_plugs_into_guarded_policy() -> None:
     action = policy.act(None, geometry)  # type: ignore[arg-type]
     assert action[0] == pytest.approx(0.1) and policy.last_tier == int(Tier.NOMINAL)
     assert policy.counters == {"soft_triggers": 0, "soft_accepted": 0, "recovery_steps": 1,
-                               "recovery_entries": 1}
+                               "recovery_entries": 1, "fail_safe_steps": 0}
 
 
 def test_risk_target_by_hand() -> None:
