@@ -122,38 +122,6 @@ def test_handover_matches_reference_and_corrects_after_a_lock(recorded: Any) -> 
     assert 0 < sum(handed.get(t, 0) for t in soft) <= 5 * plain["recovery"], handed
 
 
-def test_handover_corrects_an_emergency_before_recovery(recorded: Any) -> None:
-    """During a hand-over, an emergency at a_nom (Eq. 4.13) is corrected first: the fast and
-    the reference cascade agree, and some such states end in an accepted correction whose
-    reference risk is below θ_rec instead of a new Recovery lock."""
-    guard, states, _, _ = recorded
-    config = dataclasses.replace(guard.config, recovery_handover=20, **TABLE_B3_LOSS)
-    fast, ref = _pair(recorded, config)
-    starts = set(states.episode_starts.tolist())
-    rescued = 0
-    for i in range(len(states)):
-        if i in starts:
-            fast.reset()
-            ref.reset()
-        args = (states.features[i], states.nominal[i], float(states.clearance[i]),
-                float(states.approach[i]))
-        handing = bool(fast.lock.handover[0] > 0)
-        a_fast, d_fast = fast.decide(*args)
-        a_ref, d_ref = ref.decide(*args)
-        assert d_fast.tier == d_ref.tier, f"state {i}: {d_fast.tier.label} vs {d_ref.tier.label}"
-        # float32 vs float64 projections: a few 1e-5 apart over 2000 states of corrections
-        assert np.max(np.abs(a_fast - a_ref)) <= 5 * TOLERANCE
-        emergency = args[2] < config.recovery_enter and float(fast.reference._evaluate_grouped(
-            args[0][None].astype(np.float32), args[1][None, None].astype(np.float32),
-            disagreement=False)[0][0]) >= config.recovery_threshold
-        if handing and emergency and d_fast.tier.label == "soft":
-            after = float(fast.reference._evaluate_grouped(
-                args[0][None].astype(np.float32), a_fast[None, None], disagreement=False)[0][0])
-            assert after < config.recovery_threshold
-            rescued += 1
-    assert rescued > 0
-
-
 def test_forced_soft_correction_matches_reference(recorded: Any) -> None:
     guard, states, _, _ = recorded
     fast, ref = _pair(recorded, _forced_soft(guard.config))

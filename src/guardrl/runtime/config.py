@@ -57,10 +57,8 @@ class GuardConfig:
     """Hand-over after a Recovery lock (a deviation, ``docs/robustness.md#hand-over``): the
     first this-many steps after a lock's release that pass the directional gate (the state
     approaches again) run soft correction as if trigger C1 had fired, so the nominal cannot
-    steer straight back in unopposed. During the hand-over an emergency (Eq. 4.13 at a_nom)
-    runs the correction first and re-enters Recovery only if the correction is rejected or
-    the reference critic still reads Q̂_H^ref(a_soft) >= θ_rec; an episode reset ends the
-    hand-over. 0 (the thesis): off. Needs a per-env state:
+    steer straight back in unopposed; an emergency (Eq. 4.13) still re-enters Recovery, and
+    an episode reset ends the hand-over. 0 (the thesis): off. Needs a per-env state:
     :meth:`Guardrail.decide` or a :class:`RecoveryLock`."""
     candidates: int = 64
     """Number K of random candidates drawn in the trust region (Eq. 4.18); >= 1."""

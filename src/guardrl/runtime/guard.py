@@ -645,7 +645,6 @@ class Guardrail:
         recovery_rows: list[int] = []
         rows: list[int] = []
         handover: set[int] = set()
-        pending: list[int] = []  # hand-over emergencies, tested again on the correction
         locked = lock is not None and bool(lock.active.any())
         handing = lock is not None and cfg.recovery_handover > 0
         settled = self._settled(n, lock, clr, app) if locked and lock is not None else _NO_ROWS
@@ -703,13 +702,6 @@ class Guardrail:
                 c2 = hb >= cfg.hard_low and sb >= cfg.soft_threshold
                 c3 = ub >= cfg.uncertainty_threshold
                 trig[i] = (c1, c2, c3)
-                if j in ref and ref[j] >= cfg.recovery_threshold and cfg.soft_correction \
-                        and i in handover:  # during a hand-over: correct first
-                    recf[i, _HA] = hb
-                    recf[i, _SA] = sb
-                    pending.append(i)
-                    soft_rows.append(i)
-                    continue
                 if j in ref and ref[j] >= cfg.recovery_threshold:
                     tiers[i] = _RECOVERY
                     lsteps[i] = 1
@@ -726,8 +718,6 @@ class Guardrail:
         # 5.-6. Soft correction and acceptance, in chunks.
         for start in range(0, len(soft_rows), _SOFT_CHUNK):
             self._soft_correct(np.asarray(soft_rows[start : start + _SOFT_CHUNK]), lock, warm)
-        if pending:
-            recovery_rows.extend(self._handover_emergencies(pending, lock))
         # Recovery action (Eq. 4.22) for locked and emergency states.
         if recovery_rows:
             if self.recovery is None:  # a lock can only exist with an actor; be explicit
@@ -738,32 +728,6 @@ class Guardrail:
             np.maximum(out, self._low32, out=out)
             np.minimum(out, self._high32, out=out)
             act[picked] = out
-
-    def _handover_emergencies(self, pending: list[int], lock: RecoveryLock | None) -> list[int]:
-        """Hand-over rows whose a_nom was an emergency (Eq. 4.13): an accepted correction
-        whose reference risk Q̂_H^ref(a_soft) is below θ_rec stands; the others enter
-        Recovery now (returned), as without a hand-over."""
-        cfg = self.config
-        accepted = [i for i in pending if self._acc[i]]
-        clear: set[int] = set()
-        if accepted:
-            picked = np.asarray(accepted)
-            values = self.reference._evaluate_grouped(
-                self._phi[picked], self._act[picked][:, None, :], disagreement=False)[0]
-            clear = {i for i, v in zip(accepted, values.tolist(), strict=True)
-                     if v < cfg.recovery_threshold}
-        out = [i for i in pending if i not in clear]
-        for i in out:
-            self._tier[i] = _RECOVERY
-            self._lsteps[i] = 1
-            self._acc[i] = False
-            self._recf[i, _HA] = self._recf[i, _SA] = np.nan
-            if lock is not None:
-                lock.active[i] = True
-                lock.steps[i] = 1
-                lock.handover[i] = 0
-                lock.warm[i] = False
-        return out
 
     def _settled(self, n: int, lock: RecoveryLock, clr: list[float],
                  app: list[float]) -> frozenset[int] | set[int]:

@@ -133,17 +133,6 @@ class ReferenceGuard:
             ref = hard if self.reference is self.critic else float(
                 _values(self.reference, phi, a_nom[None])[0][0])
             if ref >= cfg.recovery_threshold:
-                if handing and cfg.soft_correction:  # a hand-over corrects first
-                    a_soft, h_soft, s_soft = self._soft_correction(phi, a_nom, hard, warm)
-                    d_soft = float(((a_soft - a_nom) ** 2).sum())
-                    if bool(accept_correction(hard, soft, h_soft, s_soft, d_soft, cfg)[0]) and \
-                            float(_values(self.reference, phi, a_soft[None])[0][0]) < \
-                            cfg.recovery_threshold:
-                        record.hard_risk_after, record.soft_cost_after = h_soft, s_soft
-                        record.accepted, record.tier = True, Tier.SOFT
-                        if cfg.warm_start:
-                            self.warm_offset = a_soft - a_nom
-                        return a_soft, record
                 self.locked, self.lock_steps, self.handover = True, 1, 0
                 record.tier, record.lock_steps = Tier.RECOVERY, 1
                 return self._recovery_action(phi, a_nom), record
