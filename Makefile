@@ -60,14 +60,16 @@ bench-guard-pointmaze-medium bench-guard-pointmaze-large: bench-guard-pointmaze-
 	OMP_NUM_THREADS=1 $(BIN)/guardrl reproduce pointmaze-$* --online-steps $(ONLINE_STEPS) --no-progress
 
 # PointMaze baselines and generalisation, after bench-guard-*: Recovery RL
-# for the same 3 seeds and online budget as the guard, then the baseline rows (Nominal,
+# for the same 3 seeds at the thesis's 100,000 online steps (RECOVERY_RL_STEPS; issue 16:
+# a starved baseline flatters the guard), then the baseline rows (Nominal,
 # Guardrail, DWA, Recovery RL at ε 0.5 and 0.8) on the same held-out episodes
 # (results/TASK/baselines.json), the velocity-perturbation test (perturbed.json) and, for
 # Large, the zero-shot Narrow Wall test (results/pointmaze-large-narrow/narrow_wall.json).
 BASELINE_ROWS := nominal guardrail dwa recovery_rl recovery_rl_eps0.8
+RECOVERY_RL_STEPS ?= 100000
 bench-baselines-pointmaze-medium bench-baselines-pointmaze-large: bench-baselines-pointmaze-%: $(STAMP)
 	for seed in 0 1 2; do OMP_NUM_THREADS=1 $(BIN)/guardrl train-recovery-rl pointmaze-$* \
-		--recovery-rl.seed $$seed --recovery-rl.total-steps $(ONLINE_STEPS) --no-progress || exit 1; done
+		--recovery-rl.seed $$seed --recovery-rl.total-steps $(RECOVERY_RL_STEPS) --no-progress || exit 1; done
 	OMP_NUM_THREADS=1 $(BIN)/guardrl evaluate pointmaze-$* --protocol baselines \
 		--methods $(BASELINE_ROWS) --no-progress
 	$(MAKE) bench-stress-pointmaze-$*
