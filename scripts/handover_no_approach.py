@@ -1,0 +1,78 @@
+"""An experiment against Panda's remaining Recovery bounces (issue 18), not a guard option:
+during the hand-over after a Recovery lock (``GuardConfig.recovery_handover``), remove the
+executed displacement's component toward the obstacle (a ← a + max(0, −ĝᵀa)·ĝ, clipped
+to the box), so that the arm cannot creep back to δ_enter under accepted corrections.
+
+Runs the committed guard of ``RUN/online/seed<k>`` on selection-pool episodes only, with
+the hand-over alone and with the projection, and prints the bouncing-episode count
+(more than 3 Recovery entries), Recovery steps, collisions and task success.
+
+    python scripts/handover_no_approach.py panda-reach-obstacle runs/panda-reach-obstacle 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _run import add_run_arguments, open_run  # noqa: E402
+
+from guardrl.evaluation.rollout import GuardedPolicy, evaluate_policy  # noqa: E402
+from guardrl.experiments.artifacts import load_guard, online_dir  # noqa: E402
+from guardrl.nominal.load import run_nominal_factory  # noqa: E402
+from guardrl.tasks.base import Geometry  # noqa: E402
+
+
+class NoApproachHandover(GuardedPolicy):
+    """:class:`GuardedPolicy` whose executed action, while the guard's hand-over counter
+    runs, has no component toward the obstacle (displacement-commanded arms)."""
+
+    def decide(self, proposal: np.ndarray, geometry: Geometry,
+               stamp: int | None = None) -> np.ndarray:
+        handing = bool(self.guard.lock.handover[0] > 0)
+        action = super().decide(proposal, geometry, stamp)
+        if handing and self.last_tier != 4:  # not a Recovery step
+            away = np.asarray(geometry.away, dtype=np.float64)[: action.shape[0]]
+            toward = float(away @ action)
+            if toward < 0:
+                action = action - toward * away
+            space = self.env.action_space
+            action = np.clip(action, space.low, space.high).astype(np.float32)
+        return action
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_run_arguments(parser)
+    parser.add_argument("--handover", type=int, default=20)
+    args = parser.parse_args()
+    task, env, low, high, _ = open_run(args)
+    env.close()
+    make_nominal = run_nominal_factory(task, args.run_dir)
+    seeds = [args.seed_base + i for i in range(args.episodes)]
+    for name, cls in (("hand-over", GuardedPolicy), ("hand-over, no approach",
+                                                     NoApproachHandover)):
+        def make_policy(env: Any, cls: Any = cls) -> Any:
+            guard = load_guard(task.name, online_dir(args.run_dir, args.training_seed),
+                               args.run_dir / "critic" / "critic.pt", "guardrail", low, high,
+                               deploy={"guard": {"recovery_handover": args.handover}})
+            return cls(task, env, make_nominal(env), guard)
+
+        summary, _ = evaluate_policy(task, make_policy, seeds, progress=False)
+        print(json.dumps({"row": name, "training_seed": args.training_seed,
+                          **{k: summary[k] for k in ("bounce_episodes", "recovery_entries_max",
+                                                     "recovery_steps", "collision_rate",
+                                                     "task_success", "mean_steps")}}),
+              flush=True)
+
+
+if __name__ == "__main__":
+    main()
