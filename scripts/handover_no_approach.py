@@ -53,6 +53,10 @@ def main() -> None:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     add_run_arguments(parser)
     parser.add_argument("--handover", type=int, default=20)
+    parser.add_argument("--entries", action="store_true",
+                        help="also print every Recovery entry (step, clearance, reach "
+                             "stage, hand position) of the episodes with more than 3, "
+                             "with the projection on")
     args = parser.parse_args()
     task, env, low, high, _ = open_run(args)
     env.close()
@@ -72,6 +76,26 @@ def main() -> None:
                                                      "recovery_steps", "collision_rate",
                                                      "task_success", "mean_steps")}}),
               flush=True)
+    if args.entries:
+        env = task.make_env()
+        policy = make_policy(env, NoApproachHandover)
+        for seed in seeds:
+            obs, _ = task.reset(env, seed)
+            policy.reset()
+            entries = []
+            for t in range(task.max_episode_steps):
+                geometry = task.geometry(env, obs)
+                action = policy.act(obs, geometry)
+                if policy.last_tier == 4 and policy.last_lock_steps == 1:
+                    entries.append({"step": t, "clearance": round(geometry.clearance, 4),
+                                    "stage": int(task.sim(env).stage),
+                                    "hand": np.round(task.position(obs), 3).tolist()})
+                obs, _, terminated, truncated, _ = env.step(action)
+                if terminated or truncated:
+                    break
+            if len(entries) > 3:
+                print(json.dumps({"seed": seed, "entries": entries}), flush=True)
+        env.close()
 
 
 if __name__ == "__main__":
