@@ -27,6 +27,7 @@ from _run import add_run_arguments, open_run  # noqa: E402
 from guardrl.evaluation.rollout import GuardedPolicy, evaluate_policy  # noqa: E402
 from guardrl.experiments.artifacts import load_guard, online_dir  # noqa: E402
 from guardrl.nominal.load import run_nominal_factory  # noqa: E402
+from guardrl.runtime.records import Tier  # noqa: E402
 from guardrl.tasks.base import Geometry  # noqa: E402
 
 
@@ -38,7 +39,7 @@ class NoApproachHandover(GuardedPolicy):
                stamp: int | None = None) -> np.ndarray:
         handing = bool(self.guard.lock.handover[0] > 0)
         action = super().decide(proposal, geometry, stamp)
-        if handing and self.last_tier != 4:  # not a Recovery step
+        if handing and self.last_tier != Tier.RECOVERY:
             away = np.asarray(geometry.away, dtype=np.float64)[: action.shape[0]]
             toward = float(away @ action)
             if toward < 0:
@@ -57,6 +58,10 @@ def main() -> None:
                         help="also print every Recovery entry (step, clearance, reach "
                              "stage, hand position) of the episodes with more than 3, "
                              "with the projection on")
+    parser.add_argument("--trace", type=int, default=None, metavar="SEED",
+                        help="print every step of episode SEED under the hand-over alone: "
+                             "tier, clearance, v_app, Recovery lock step, hand-over steps "
+                             "left")
     args = parser.parse_args()
     task, env, low, high, _ = open_run(args)
     env.close()
@@ -76,6 +81,23 @@ def main() -> None:
                                                      "recovery_steps", "collision_rate",
                                                      "task_success", "mean_steps")}}),
               flush=True)
+    if args.trace is not None:
+        env = task.make_env()
+        policy = make_policy(env, GuardedPolicy)
+        obs, _ = task.reset(env, args.trace)
+        policy.reset()
+        for t in range(task.max_episode_steps):
+            geometry = task.geometry(env, obs)
+            left = int(policy.guard.lock.handover[0])
+            action = policy.act(obs, geometry)
+            print(json.dumps({"step": t, "tier": Tier(policy.last_tier).label,
+                              "clearance": round(geometry.clearance, 4),
+                              "approach": round(geometry.approach_speed, 3),
+                              "lock_step": policy.last_lock_steps, "handover_left": left}))
+            obs, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                break
+        env.close()
     if args.entries:
         env = task.make_env()
         policy = make_policy(env, NoApproachHandover)
@@ -86,7 +108,7 @@ def main() -> None:
             for t in range(task.max_episode_steps):
                 geometry = task.geometry(env, obs)
                 action = policy.act(obs, geometry)
-                if policy.last_tier == 4 and policy.last_lock_steps == 1:
+                if policy.last_tier == Tier.RECOVERY and policy.last_lock_steps == 1:
                     entries.append({"step": t, "clearance": round(geometry.clearance, 4),
                                     "stage": int(task.sim(env).stage),
                                     "hand": np.round(task.position(obs), 3).tolist()})

@@ -154,11 +154,7 @@ class FaultyGuardedPolicy(GuardedPolicy):
 
     def __init__(self, task: Task, env: Any, nominal: Callable[[Any], np.ndarray],
                  guard: Any, faults: FaultConfig | None = None, stamped: bool = False) -> None:
-        from guardrl.runtime.sensing import sensing_for
-
-        config = getattr(guard, "config", None)
-        sensing = sensing_for(task, config, stamped) if config is not None else None
-        super().__init__(task, env, nominal, guard, sensing)
+        super().__init__(task, env, nominal, guard, stamped)
         self.faults = faults if faults is not None else FaultConfig()
         self.stamped = bool(stamped)
         space = env.action_space

@@ -64,14 +64,14 @@ class GuardedPolicy:
     candidate trigger fired, ``soft_accepted``: corrections executed, ``recovery_steps``,
     ``recovery_entries``: Recovery locks started, ``fail_safe_steps``: rejected inputs).
 
-    ``sensing`` (:class:`~guardrl.runtime.sensing.Sensing`) turns the geometry the guard is
-    shown into its estimate of the present one (a guard whose config sets
-    ``observation_latency`` or ``clearance_noise`` gets one built for it); a stale stamped
-    observation gets the guard's fail-safe action.
+    A guard whose config sets ``observation_latency`` or ``clearance_noise``, or that is
+    shown ``stamped`` observations, decides through :attr:`sensing`
+    (:class:`~guardrl.runtime.sensing.Sensing`): on its estimate of the present geometry,
+    with the guard's fail-safe action for a stale stamped observation.
     """
 
     def __init__(self, task: Task, env: Any, nominal: Callable[[Any], np.ndarray],
-                 guard: Any, sensing: Any = None) -> None:
+                 guard: Any, stamped: bool = False) -> None:
         from guardrl.runtime.records import Tier
         from guardrl.runtime.sensing import sensing_for
 
@@ -79,8 +79,7 @@ class GuardedPolicy:
         self._soft, self._rejected, self._recovery = Tier.SOFT, Tier.SOFT_REJECTED, Tier.RECOVERY
         self._invalid = Tier.INVALID
         config = getattr(guard, "config", None)
-        self.sensing = sensing if sensing is not None or config is None else \
-            sensing_for(task, config)
+        self.sensing = None if config is None else sensing_for(task, config, stamped)
         self.counters = {"soft_triggers": 0, "soft_accepted": 0, "recovery_steps": 0,
                          "recovery_entries": 0, "fail_safe_steps": 0}
         self.last_tier = 0
@@ -104,23 +103,8 @@ class GuardedPolicy:
                stamp: int | None = None) -> np.ndarray:
         """The guard's action for ``proposal`` given the geometry it is shown (measured at
         step ``stamp`` of the episode, where known); counts it."""
-        from guardrl.runtime.sensing import StaleObservationError
-
-        sensing = self.sensing
-        if sensing is None:
-            action, decision, _, _ = guarded_step(self.task, self.guard, geometry, proposal)
-        else:
-            try:
-                seen, phi = sensing.observe(geometry, stamp)
-            except StaleObservationError as exc:
-                if self.guard.config.on_invalid == "raise":
-                    raise
-                action, decision = self.guard.fail_safe(self.task.features(geometry),
-                                                        proposal, str(exc))
-            else:
-                action, decision, _, _ = guarded_step(self.task, self.guard, seen, proposal,
-                                                      features=phi)
-            sensing.record(action)
+        action, decision, _, _ = guarded_step(self.task, self.guard, geometry, proposal,
+                                              sensing=self.sensing, stamp=stamp)
         tier = decision.tier
         previous, self.last_tier = self.last_tier, int(tier)
         # a guardrail's Decision has lock_steps; a Recovery RL switch's decision has none,

@@ -29,9 +29,9 @@ Recovery entry and release tests (Eq. 4.13 and the exit rule) read the lower con
 bound d̂ − :data:`NOISE_MARGIN`·σ_f, so a noisy reading neither delays an entry nor releases
 a lock early. The approach speed is recomputed from the filtered ĝ̂.
 
-Everything here runs once per control step and only when an option is on; it allocates a
-few small arrays per step (the geometry record itself is a fresh dataclass), which the
-benchmarks count in the sensing rows of ``make bench-alloc``.
+Everything here runs once per control step, outside the allocation-free decision, and only
+when an option is on (or observations are stamped); it allocates a few small arrays per
+step, like the task adapter's geometry record itself.
 """
 
 from __future__ import annotations
@@ -102,16 +102,12 @@ class Sensing:
         """σ_f: the standard deviation of the filtered clearance under white noise σ."""
         self._memory = LAG_MEMORY if getattr(task, "motion_lag", 0.0) > 0 else 0
         self._actions = np.zeros((max(self.latency, 1) + 1 + self._memory, task.action_dim))
-        self._count = 0
-        self._estimate: Geometry | None = None
         self.adaptive = adaptive
         """Whether the margin grows with the noise level the innovations show."""
-        self._innovation = self.noise ** 2 * 2.0 / (2.0 - self.gain)
-
-    @property
-    def steps(self) -> int:
-        """Actions recorded since the last reset (the present step's index)."""
-        return self._count
+        self._count = 0
+        self._estimate: Geometry | None = None
+        self._innovation = 0.0
+        self.reset()
 
     def reset(self) -> None:
         self._count = 0

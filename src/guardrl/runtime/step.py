@@ -12,11 +12,15 @@ loop all call it, so a guard decides identically wherever it runs.
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
 import numpy as np
 
+from guardrl.runtime.sensing import StaleObservationError
+
 if TYPE_CHECKING:
+    from guardrl.runtime.sensing import Sensing
     from guardrl.tasks.base import Geometry, Task
 
 
@@ -42,13 +46,30 @@ class GuardedStep(NamedTuple):
 
 
 def guarded_step(task: Task, guard: Decider, geometry: Geometry, proposal: np.ndarray,
-                 features: np.ndarray | None = None) -> GuardedStep:
+                 features: np.ndarray | None = None, sensing: Sensing | None = None,
+                 stamp: int | None = None) -> GuardedStep:
     """Decide the executed action for ``proposal`` (a_nom) in the state ``geometry``.
 
     ``features`` is φ(s) when the caller has already computed it (``task.features(geometry)``
-    otherwise).
+    otherwise). With ``sensing`` (:mod:`guardrl.runtime.sensing`), ``geometry`` is what the
+    guard is shown (measured at step ``stamp``, where known): the guard decides on the
+    estimate of the present geometry, a stale observation gets the guard's ``on_invalid``
+    fail-safe (or raises :class:`StaleObservationError` with ``"raise"``; clearance and
+    approach are then NaN), and the executed action is recorded for the forward model.
     """
+    if sensing is not None:
+        try:
+            geometry, features = sensing.observe(geometry, stamp)
+        except StaleObservationError as exc:
+            if guard.config.on_invalid == "raise":  # type: ignore[attr-defined]
+                raise
+            action, decision = guard.fail_safe(  # type: ignore[attr-defined]
+                task.features(geometry), proposal, str(exc))
+            sensing.record(action)
+            return GuardedStep(action, decision, math.nan, math.nan)
     approach = task.gate_approach(geometry.approach_speed, geometry.away, proposal)
     phi = task.features(geometry) if features is None else features
     action, decision = guard.decide(phi, proposal, geometry.clearance, approach)
+    if sensing is not None:
+        sensing.record(action)
     return GuardedStep(action, decision, geometry.clearance, approach)

@@ -25,7 +25,7 @@ from guardrl.runtime.audit import DecisionLog
 from guardrl.runtime.bundle import FeatureSpec
 from guardrl.runtime.guard import Guardrail
 from guardrl.runtime.records import Decision, Tier
-from guardrl.runtime.sensing import Sensing, StaleObservationError, sensing_for
+from guardrl.runtime.sensing import Sensing, sensing_for
 from guardrl.runtime.step import guarded_step
 
 if TYPE_CHECKING:
@@ -287,26 +287,6 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
                 f"({type(exc).__name__}: {exc}); build the env with task.make_env()"
             ) from exc
 
-    def _sensed_step(self, geometry: Geometry, nominal: Any) -> tuple[np.ndarray, Decision,
-                                                                      float, float]:
-        """The guarded step on the sensing estimate of the present geometry; a stale stamped
-        observation gets the ``on_invalid`` fail-safe (or raises with ``"raise"``)."""
-        sensing = self.sensing
-        assert sensing is not None
-        try:
-            seen, phi = sensing.observe(geometry, self._stamp)
-        except StaleObservationError as exc:
-            if self.guard.config.on_invalid == "raise":
-                raise
-            executed, decision = self.guard.fail_safe(self.task.features(geometry), nominal,
-                                                      str(exc))
-            clearance = approach = math.nan
-        else:
-            executed, decision, clearance, approach = guarded_step(self.task, self.guard, seen,
-                                                                   nominal, features=phi)
-        sensing.record(executed)
-        return executed, decision, clearance, approach
-
     def _decide(self, nominal: Any) -> tuple[np.ndarray, Decision, dict[str, Any]]:
         if not self._started:
             raise ResetNeeded("GuardedEnv: call reset() before step()")
@@ -316,11 +296,10 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
             executed, decision = self.guard.decide(nan, nominal, math.nan, math.nan)
             decision.invalid_reason = self._obs_error
             clearance = approach = math.nan
-        elif self.sensing is None:
-            executed, decision, clearance, approach = guarded_step(self.task, self.guard,
-                                                                   geometry, nominal)
         else:
-            executed, decision, clearance, approach = self._sensed_step(geometry, nominal)
+            executed, decision, clearance, approach = guarded_step(
+                self.task, self.guard, geometry, nominal, sensing=self.sensing,
+                stamp=self._stamp)
         self.last_decision = decision
         self._clearance, self._approach = float(clearance), float(approach)
         executed = np.asarray(executed, dtype=self._dtype)
