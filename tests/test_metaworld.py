@@ -291,6 +291,32 @@ def test_protocols_write_results_with_cis_and_contingency(tiny_mw_two_seeds, tmp
         assert all(Path(f).is_file() for f in summary["figures"])
 
 
+def test_per_seed_rows_by_hand() -> None:
+    """The per-training-seed table reads each seed's own episodes; the Nominal (one run) has
+    no per-seed rows."""
+    from guardrl.experiments.paired import per_seed_rows, per_seed_table
+
+    def ep(seed: int, success: bool, collisions: int, steps: int, soft: int) -> dict:
+        return {"seed": seed, "task_success": success, "collisions": collisions,
+                "steps": steps, "min_clearance": 0.05, "soft_accepted": soft}
+
+    result = {"training_seeds": [3, 7], "per_episode": {
+        "nominal": [[ep(0, True, 2, 10, 0), ep(1, False, 0, 20, 0)]],
+        "guardrail": [[ep(0, True, 0, 10, 4), ep(1, True, 1, 20, 2)],
+                      [ep(0, False, 0, 40, 6), ep(1, False, 0, 20, 0)]]}}
+    rows = per_seed_rows(result)
+    assert set(rows) == {"guardrail"}
+    first, second = rows["guardrail"]
+    assert first["task_success"] == 1.0 and second["task_success"] == 0.0
+    assert first["collision_free_instances"] == 1 and second["collision_free_instances"] == 2
+    assert first["hard_frame_ratio"] == pytest.approx((0 / 10 + 1 / 20) / 2)
+    assert second["mean_steps"] == 30.0 and first["soft_accepted"] == 3.0
+    table = "\n".join(per_seed_table(result))
+    assert "| 3 | 1.000 |" in table and "| 7 | 0.000 |" in table
+    assert per_seed_table({"training_seeds": [0], "per_episode": {
+        "guardrail": [[ep(0, True, 0, 10, 1)]]}}) == []
+
+
 def test_paired_stage_rejects_empty_or_repeated_training_seeds() -> None:
     from guardrl.errors import ConfigError
     from guardrl.experiments.paired import PairedStage

@@ -445,6 +445,51 @@ def _count(value: Any) -> str:
     return str(value) if isinstance(value, int) else f"{value:.1f}"
 
 
+PER_SEED_METRICS = ("task_success", "hard_frame_ratio", "cf_success", "mean_steps",
+                    "soft_accepted", "recovery_steps")
+"""The per-training-seed columns of the paired tables (from ``per_episode``)."""
+
+
+def per_seed_rows(result: dict[str, Any]) -> dict[str, list[dict[str, float]]]:
+    """Each row's metrics per training seed, from the result's ``per_episode`` records:
+    ``{method: [{metric: mean over that seed's instances, "collision_free_instances": n}]}``
+    for the methods that ran per seed (not the Nominal, which ran once)."""
+    out: dict[str, list[dict[str, float]]] = {}
+    for method, seeds in result.get("per_episode", {}).items():
+        if len(seeds) < 2:
+            continue
+        rows = []
+        for records in seeds:
+            episodes = [EpisodeMetrics(**r) for r in records]
+            summary = summarize(episodes)
+            row = {k: summary[k] for k in PER_SEED_METRICS}
+            row["collision_free_instances"] = float(sum(e.collisions == 0 for e in episodes))
+            rows.append(row)
+        out[method] = rows
+    return out
+
+
+def per_seed_table(result: dict[str, Any]) -> list[str]:
+    """Markdown lines of :func:`per_seed_rows` (nothing for a one-seed result)."""
+    rows = per_seed_rows(result)
+    if not rows:
+        return []
+    seeds = result.get("training_seeds", [])
+    lines = ["", "Per training seed (means over that seed's instances; `scripts/paired_report.py "
+             "FILE` prints this table from a saved JSON):", "",
+             "| Method | Training seed | Task success | Hard-frame ratio | Collision-free "
+             "instances | CF success | Mean steps | Soft / Recovery per episode |",
+             "|---|---|---|---|---|---|---|---|"]
+    for method, per in rows.items():
+        for seed, r in zip(seeds, per, strict=False):
+            lines.append(
+                f"| {row_title(method)} | {seed} | {r['task_success']:.3f} "
+                f"| {r['hard_frame_ratio']:.4f} | {int(r['collision_free_instances'])} "
+                f"| {r['cf_success']:.3f} | {r['mean_steps']:.1f} "
+                f"| {r['soft_accepted']:.1f} / {r['recovery_steps']:.1f} |")
+    return lines
+
+
 def render_paired_markdown(result: dict[str, Any]) -> str:
     """Tables 5.5/D.1 (rows with CIs) and 5.7 (ablation, trigger counts) for one protocol."""
     n = result["instances"]
@@ -488,6 +533,7 @@ def render_paired_markdown(result: dict[str, Any]) -> str:
             f"{_ci(m['task_success_change_ci'])} | {m['hard_frame_ratio_change']:+.3f} "
             f"{_ci(m['hard_frame_ratio_change_ci'])} | {c['both_succeed']} | "
             f"{c['only_nominal']} | {c['only_other']} | {c['both_fail']} |")
+    lines += per_seed_table(result)
     if result.get("rescue_instance") is not None:
         lines += ["", f"Rescue episode (Figs. 5.6/5.7): instance {result['rescue_instance']}, "
                   f"training seed {result.get('rescue_training_seed', seeds[0])}."]
