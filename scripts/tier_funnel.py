@@ -207,6 +207,15 @@ SUITES: dict[str, list[dict[str, Any]]] = {
         _row("seeker: Full, as trained", "guardrail", proposer="seeker"),
         _row("seeker: Full, κ 0.7, settled release", "guardrail", "kappa0.7-settled", "seeker"),
     ],
+    # Meta-World's held gripper (GuardConfig.held_action_dims) against correcting it too
+    "held": [
+        _row("Full, calibrated", "guardrail", calibrated=True),
+        _row("Full, calibrated, every component", "guardrail",
+             '{"guard": {"held_action_dims": []}}', calibrated=True),
+        _row("Soft-only, calibrated", "soft_only", calibrated=True),
+        _row("Soft-only, calibrated, every component", "soft_only",
+             '{"guard": {"held_action_dims": []}}', calibrated=True),
+    ],
     "arm-seeker": [
         _row("seeker: Full, calibrated", "guardrail", proposer="seeker", calibrated=True),
         _row("seeker: Recovery-only", "recovery_only", proposer="seeker"),

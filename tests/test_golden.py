@@ -43,11 +43,20 @@ def test_decisions_match_golden(states: dict[str, np.ndarray]) -> None:
     tiers = set(expected["sensitive/single/tier"].tolist())
     assert {0, 1, 2, 3, 4} <= tiers
     for key, value in expected.items():
-        if value.dtype.kind == "f":  # float32 numerics: tolerate another CPU's last bit
-            np.testing.assert_allclose(np.asarray(got[key]), value, rtol=1e-6, atol=1e-6,
-                                       err_msg=key)
-        else:
-            np.testing.assert_array_equal(np.asarray(got[key]), value, err_msg=key)
+        g = np.asarray(got[key])
+        if value.dtype.kind != "f":
+            np.testing.assert_array_equal(g, value, err_msg=key)
+        elif key.startswith("sensitive/"):
+            # the demo guard refines with λ_S = λ_a = 0, so where the hinge is met the
+            # normalised step ∇L/(‖∇L‖ + ε) of Eq. 4.19 points where float32 rounding says,
+            # and rounding differs with the CPU's BLAS kernels (an AMD EPYC's OpenBLAS moves
+            # 9 of 2,874 action components by up to 1.6e-3, every tier the same): a few
+            # such components may move within the step size, all the rest by the last bit
+            off = ~np.isclose(g, value, rtol=1e-6, atol=1e-6, equal_nan=True)
+            assert off.mean() <= 0.01, f"{key}: {off.sum()} of {off.size} values moved"
+            np.testing.assert_allclose(g, value, rtol=0, atol=5e-3, err_msg=key)
+        else:  # float32 numerics: tolerate another CPU's last bit
+            np.testing.assert_allclose(g, value, rtol=1e-6, atol=1e-6, err_msg=key)
 
 
 def test_presets_match_golden() -> None:

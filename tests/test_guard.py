@@ -586,6 +586,52 @@ def test_candidates_are_uniform_in_the_ball() -> None:
     np.testing.assert_array_equal(a, np.concatenate([b0, b1]))
 
 
+def test_held_components_stay_at_the_centre_and_the_rest_is_uniform() -> None:
+    """``free``: held components equal the centre; the free ones are uniform in their ball
+    (in 2 free dimensions of 3, P(r <= δ/√2) = 1/2); no mask draws the same as all-free."""
+    rng = np.random.default_rng(0)
+    radius, k = 0.5, 4000
+    centers = np.array([[0.1, -0.2, 0.3]], dtype=np.float32)
+    low, high = -np.ones(3, dtype=np.float32), np.ones(3, dtype=np.float32)
+    free = np.array([1.0, 0.0, 1.0], dtype=np.float32)
+    out = sample_trust_region(rng, centers, radius, low, high,
+                              np.empty((1, k, 3), dtype=np.float32), free=free)
+    assert np.all(out[0, :, 1] == centers[0, 1])
+    dist = np.linalg.norm(out[0] - centers[0], axis=-1)
+    assert dist.max() <= radius + 1e-6
+    assert np.mean(dist <= radius / math.sqrt(2)) == pytest.approx(0.5, abs=0.03)
+    a = sample_trust_region(np.random.default_rng(5), centers, radius, low, high,
+                            np.empty((1, 16, 3), dtype=np.float32))
+    b = sample_trust_region(np.random.default_rng(5), centers, radius, low, high,
+                            np.empty((1, 16, 3), dtype=np.float32), free=np.ones(3, np.float32))
+    np.testing.assert_array_equal(a, b)
+
+
+def test_held_component_is_never_corrected() -> None:
+    """A critic whose risk falls fastest along a1: with a1 held, every accepted correction
+    keeps a1 at the nominal and moves a0 instead; a held index outside the action or a
+    repeated one is a ConfigError; JSON lists become tuples."""
+    critic = make_critic(risk=0.5, slope=(-1.0, -3.0))
+    base = dict(recovery=False, hard_high=0.0, hard_low=0.0, feasibility_margin=0.0,
+                merit_threshold=0.0)
+    free = make_guard(critic, **base)
+    held = make_guard(critic, **base, held_action_dims=(1,))
+    nom = np.array([0.0, 0.0])
+    a_free, d_free = free.decide(PHI, nom, 1.0, 1.0)
+    a_held, d_held = held.decide(PHI, nom, 1.0, 1.0)
+    assert d_free.tier is Tier.SOFT and d_held.tier is Tier.SOFT
+    assert abs(a_free[1]) > 0.1  # the unconstrained correction uses a1
+    assert a_held[1] == 0.0 and a_held[0] > 0.02  # risk falls along +a0 too
+    assert d_held.hard_risk_after < d_held.hard_risk_before
+    with pytest.raises(ConfigError, match="outside the 2-dimensional action"):
+        make_guard(critic, **base, held_action_dims=(2,))
+    with pytest.raises(ConfigError, match="repeats"):
+        GuardConfig(held_action_dims=(1, 1))
+    with pytest.raises(ConfigError, match="held_action_dims"):
+        GuardConfig(held_action_dims=(-1,))
+    assert GuardConfig(held_action_dims=[0]).held_action_dims == (0,)  # type: ignore[arg-type]
+
+
 @pytest.mark.parametrize("projection_steps", [0, 8])
 def test_soft_actions_stay_in_trust_region_and_box(projection_steps: int) -> None:
     critic = random_critic(seed=21, gain=4.0)

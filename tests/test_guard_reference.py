@@ -68,7 +68,7 @@ def _pair(recorded: Any, config: GuardConfig) -> tuple[Guardrail, ReferenceGuard
 
 
 def _compare(fast: Guardrail, ref: ReferenceGuard, states: latency.RecordedStates, n: int,
-             reset_each: bool) -> dict[str, int]:
+             reset_each: bool, tolerance: float = TOLERANCE) -> dict[str, int]:
     starts = set(states.episode_starts.tolist())
     tiers: dict[str, int] = {}
     for i in range(n):
@@ -80,7 +80,7 @@ def _compare(fast: Guardrail, ref: ReferenceGuard, states: latency.RecordedState
         a_fast, d_fast = fast.decide(*args)
         a_ref, d_ref = ref.decide(*args)
         assert d_fast.tier == d_ref.tier, f"state {i}: {d_fast.tier.label} vs {d_ref.tier.label}"
-        assert np.max(np.abs(a_fast - a_ref)) <= TOLERANCE, f"state {i}: {a_fast} vs {a_ref}"
+        assert np.max(np.abs(a_fast - a_ref)) <= tolerance, f"state {i}: {a_fast} vs {a_ref}"
         assert d_fast.accepted == d_ref.accepted
         for name in ("hard_risk_before", "soft_cost_before", "hard_risk_after"):
             x, y = getattr(d_fast, name), getattr(d_ref, name)
@@ -140,7 +140,10 @@ def test_warm_start_matches_reference_and_changes_corrections(recorded: Any) -> 
     guard, states, _, _ = recorded
     config = _forced_soft(guard.config, warm_start=True)
     fast, ref = _pair(recorded, config)
-    _compare(fast, ref, states, 120, reset_each=False)
+    # a seeded candidate can start at the refinement's optimum, where ∇L/(‖∇L‖ + ε) of
+    # Eq. 4.19 is set by float32 rounding, which differs with the BLAS kernel of the CPU
+    # (1.3e-5 on one state of an AMD EPYC's OpenBLAS): 1e-4 here, the same tiers everywhere
+    _compare(fast, ref, states, 120, reset_each=False, tolerance=1e-4)
     cold, _ = _pair(recorded, _forced_soft(guard.config))
     _, _, warm_actions = latency.time_path(fast, states, limit=120, reset_each=False)
     _, _, cold_actions = latency.time_path(cold, states, limit=120, reset_each=False)
@@ -165,3 +168,20 @@ def test_unregularised_loss_matches_reference_in_tiers(recorded: Any) -> None:
     diffs_arr = np.asarray(diffs)
     assert np.mean(diffs_arr <= TOLERANCE) >= 0.95, np.sort(diffs_arr)[-10:]
     assert diffs_arr.max() <= 1e-2  # inside the trust region's δ = 0.5 by far
+
+
+def test_held_component_matches_reference_and_stays_nominal(recorded: Any) -> None:
+    """``held_action_dims``: forced corrections keep that component at a_nom's value exactly,
+    in the compiled guard and the autograd reference alike, and still move the others."""
+    guard, states, _, _ = recorded
+    fast, ref = _pair(recorded, _forced_soft(guard.config, held_action_dims=(1,)))
+    tiers = _compare(fast, ref, states, 150, reset_each=True)
+    assert tiers.get("soft", 0) >= 30, tiers
+    moved = 0
+    for i in range(150):
+        fast.reset()
+        action, d = fast.decide(states.features[i], states.nominal[i],
+                                float(states.clearance[i]), float(states.approach[i]))
+        assert action[1] == np.float32(states.nominal[i][1]) or d.tier.label != "soft"
+        moved += d.tier.label == "soft" and abs(action[0] - states.nominal[i][0]) > 1e-4
+    assert moved >= 30

@@ -74,10 +74,12 @@ def test_critic_parity(onnx_dir: Path, name: str, checkpoint: Path) -> None:
         numpy_copy = twin.evaluate_pairs(phi, action)
         for g, w, c, label in zip(got, want, numpy_copy, ("hard", "soft", "dis"), strict=True):
             assert g.shape == (n,)
-            np.testing.assert_allclose(g, w.numpy(), rtol=0, atol=TOL, err_msg=label)
-            # the guard's numpy kernel sums in another order: equal to float32 resolution
-            # (soft values of the out-of-range inputs reach ~200, where 1 ulp is 1.5e-5)
-            np.testing.assert_allclose(g, c, rtol=1e-6, atol=TOL, err_msg=label)
+            # onnxruntime, torch and the guard's numpy kernel sum in their own orders, which
+            # differ with the CPU: equal to float32 resolution (soft values of the
+            # out-of-range inputs reach ~200, where 1 ulp is 1.5e-5; a 256-wide float32 sum
+            # in another order differs by a few ulps: 2e-6 relative on an AMD EPYC)
+            np.testing.assert_allclose(g, w.numpy(), rtol=1e-5, atol=TOL, err_msg=label)
+            np.testing.assert_allclose(g, c, rtol=1e-5, atol=TOL, err_msg=label)
     # the parity is not vacuous: the sample spans the critic's whole output range
     hard = sess.run(None, dict(zip(("features", "action"), sample_inputs(4096), strict=True)))[0]
     assert hard.min() < 0.05 and hard.max() > 0.95

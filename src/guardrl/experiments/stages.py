@@ -181,10 +181,15 @@ LONG_LOCK = "_lock20"
 """Row suffix: deploy with a Recovery lock of at most 20 steps (``recovery_max_lock``), the
 last bound behind the release rule (PointMaze's preset has 8)."""
 
+ALL_DIMS = "_all_dims"
+"""Row suffix: deploy with a soft correction that may move every action component
+(``held_action_dims=()``, the thesis), the ablation row of Meta-World's held gripper."""
+
 ROW_DEPLOYS: dict[str, dict[str, dict[str, Any]]] = {
     EXIT_RELEASE: {"guard": {"recovery_release": "exit"}},
     HANDOVER: {"guard": {"recovery_handover": HANDOVER_STEPS}},
     LONG_LOCK: {"guard": {"recovery_max_lock": 20}},
+    ALL_DIMS: {"guard": {"held_action_dims": ()}},
 }
 """Row-name suffixes that deploy a trained guard with config overrides (one ablation each)."""
 

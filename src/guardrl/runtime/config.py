@@ -112,6 +112,14 @@ class GuardConfig:
     :attr:`Decision.invalid_reason`. :meth:`Guardrail.decide_batch` applies the same
     policy row by row (arrays of the wrong shape always raise)."""
 
+    held_action_dims: tuple[int, ...] = ()
+    """Action components the soft correction keeps at a_nom's value
+    (``docs/presets.md#metaworld-pick-place-wall-held_action_dims``, not in the thesis): its
+    candidates are drawn uniformly in the trust ball of the other components, and its
+    projected gradient steps (Eq. 4.19) move only those. On Meta-World the gripper command
+    (component 3) carries no wall risk, yet the critic's input includes it, and a correction
+    that eases the grip drops the object. Recovery is unchanged. () (the thesis): every
+    component."""
     observation_latency: int = 0
     """Known observation latency k in control steps (``docs/robustness.md#delay-aware-guarding``,
     not in the thesis): the geometry shown was measured k steps ago, and the guard moves it
@@ -125,6 +133,9 @@ class GuardConfig:
     release read a lower confidence bound (:mod:`guardrl.runtime.sensing`). 0: off."""
 
     def __post_init__(self) -> None:
+        held = self.held_action_dims
+        if isinstance(held, list | np.ndarray):  # from JSON
+            object.__setattr__(self, "held_action_dims", tuple(int(i) for i in held))
         self.validate()
 
     def validate(self) -> None:
@@ -179,6 +190,13 @@ class GuardConfig:
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"GuardConfig.{name} must be a bool, got {getattr(self, name)!r}")
         _cfg_int("seed", self.seed, minimum=0)
+        held = self.held_action_dims
+        if not isinstance(held, tuple) or any(
+                isinstance(i, bool) or not isinstance(i, int | np.integer) or i < 0 for i in held):
+            raise ConfigError("GuardConfig.held_action_dims must be a tuple of action "
+                              f"indices >= 0, got {held!r}")
+        if len(set(held)) != len(held):
+            raise ConfigError(f"GuardConfig.held_action_dims repeats an index: {held!r}")
         _cfg_int("observation_latency", self.observation_latency, minimum=0)
         _cfg_float("clearance_noise", self.clearance_noise, low=0.0)
         if not isinstance(self.on_invalid, str) or self.on_invalid not in _ON_INVALID:

@@ -191,6 +191,8 @@ class Guardrail:
         self._rad = np.empty((_SOFT_CHUNK, k), dtype=_F32)
         self._last_n = 0
         self._reasons: list[str] | None = None
+        self._free: tuple[tuple[int, ...], np.ndarray | None] = ((), None)
+        self._free_mask(cfg.held_action_dims)  # a held index outside the action says so here
         self.warm_up_seconds = self.warm_up() if warm else 0.0
         """Wall time of the warm-up at construction (0 with ``warm=False``)."""
 
@@ -749,6 +751,19 @@ class Guardrail:
                        if v < cfg.recovery_threshold)
         return out
 
+    def _free_mask(self, held: tuple[int, ...]) -> np.ndarray | None:
+        """The ``free`` mask of :attr:`GuardConfig.held_action_dims` (None when none is held),
+        built once per setting."""
+        if held == self._free[0]:
+            return self._free[1]
+        if any(i >= self.action_dim for i in held):
+            raise ConfigError(f"GuardConfig.held_action_dims {held} names a component outside "
+                              f"the {self.action_dim}-dimensional action")
+        free = np.ones(self.action_dim, dtype=_F32)
+        free[list(held)] = 0.0
+        self._free = (held, free if held else None)
+        return self._free[1]
+
     def _soft_correct(self, rows: np.ndarray, lock: RecoveryLock | None, warm: np.ndarray) -> None:
         """Soft correction (Eqs. 4.18-4.21) for a chunk of triggered states ``rows``.
 
@@ -768,9 +783,10 @@ class Guardrail:
         nom = self._nom[span]
         hb = self._recf[span, _HB]
         sb = self._recf[span, _SB]
+        free = self._free_mask(cfg.held_action_dims)
         cand = sample_trust_region(
             self.rng, nom, radius, low, high, out=self._cand[:r], radii=self._rad[:r],
-            work=(self._cdiff[:r], self._score[:r]),
+            work=(self._cdiff[:r], self._score[:r]), free=free,
         )
         if warm.size and lock is not None and lock.offset is not None and warm[rows].any():
             w = np.flatnonzero(warm[rows])
@@ -778,7 +794,7 @@ class Guardrail:
             np.clip(seeded, low, high, out=seeded)
             cand[w, k - 1] = seeded
         a_soft, h_soft, s_soft, d_soft = self.critic._soft_correction(
-            phi, nom, hb, cand, cfg, low, high)
+            phi, nom, hb, cand, cfg, low, high, free)
         # The trust region and the box hold by construction (see project_to_trust_region).
         if (d_soft > (radius * (1 + 1e-5)) ** 2 + 1e-10).any() or (a_soft < low).any() or (
             a_soft > high

@@ -204,7 +204,7 @@ def soft_correct_rows(phi: Any, nom: Any, hard_nom: Any, cand: Any, wt: Any, wb:
                       pts: Any, a_soft: Any, h_soft: Any, s_soft: Any, d_soft: Any,
                       score_soft: float, score_dist: float, m: int, steps: int,
                       hinge_ratio: float, two_h: float, lam_s: float, two_a: float,
-                      eta: float, radius: float, low: Any, high: Any) -> None:
+                      eta: float, radius: float, low: Any, high: Any, free: Any) -> None:
     """Soft correction numerics for R states; writes ``a_soft``, ``h_soft``, ``s_soft``,
     ``d_soft`` (the chosen correction, its Q̂_H, Q̂_S and squared distance to a_nom).
 
@@ -217,7 +217,8 @@ def soft_correct_rows(phi: Any, nom: Any, hard_nom: Any, cand: Any, wt: Any, wb:
     (2, out, in). Work buffers: ``st`` (see :func:`_prepare_state`), ``hflat`` and
     ``gflat`` (2, ≥ K · (width_0 + A)), ``acts[l]`` (2, ≥ K, width_l), ``grads[l]``
     (2, ≥ m, width_l) for the hidden layers, ``seed`` (2, ≥ m, 2), ``ga`` (2, ≥ m, A),
-    ``pts`` (≥ K, A).
+    ``pts`` (≥ K, A). ``free`` (A,) is 1 for a component the descent moves and 0 for a held
+    one (its gradient component is dropped; the candidates hold it already).
 
     Every candidate and every refined point lies in the trust ball around a_nom, so the
     layer-0 units whose pre-activation keeps its sign over the ball are affine or zero
@@ -332,7 +333,8 @@ def soft_correct_rows(phi: Any, nom: Any, hard_nom: Any, cand: Any, wt: Any, wb:
             for s in range(m):
                 norm2 = np.float32(0.0)
                 for i in range(a_dim):
-                    gi = (ga[0, s, i] + ga[1, s, i]) + np.float32(two_a) * (pts[s, i] - nom[r, i])
+                    gi = ((ga[0, s, i] + ga[1, s, i]) + np.float32(two_a) * (
+                        pts[s, i] - nom[r, i])) * free[i]
                     ga[0, s, i] = gi
                     norm2 += gi * gi
                 scale = np.float32(eta) / (np.float32(math.sqrt(norm2)) + np.float32(1e-8))

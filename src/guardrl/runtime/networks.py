@@ -8,6 +8,7 @@ Torch is only used to *read* weights from modules (:meth:`NumpyTwinCritic.from_c
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any, NamedTuple
@@ -23,6 +24,12 @@ if TYPE_CHECKING:  # torch is imported only to read weights from modules (cold-s
     from torch import nn
 
 _F32 = np.float32
+
+
+@functools.cache
+def _all_free(a_dim: int) -> np.ndarray:
+    """The ``free`` mask of a soft correction that moves every action component."""
+    return np.ones(a_dim, dtype=_F32)
 
 
 def _linear_stack(net: object, what: str) -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -334,6 +341,7 @@ class NumpyTwinCritic:
         config: GuardConfig,
         low: np.ndarray,
         high: np.ndarray,
+        free: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The numerics of one chunk of soft corrections (Eqs. 4.18-4.20), compiled.
 
@@ -343,9 +351,12 @@ class NumpyTwinCritic:
         candidate with the lowest Q̂_H (ties: the Eq. 4.18 score) after
         ``config.projection_steps`` steps of Eq. 4.19 on Eq. 4.20 for the
         ``config.refine`` best-scoring candidates (those below Q̂_H(a_nom) first). See
-        :func:`guardrl.runtime.kernels.soft_correct_rows`.
+        :func:`guardrl.runtime.kernels.soft_correct_rows`. ``free`` (A,) float32 masks the
+        held components out of the descent (None: every component moves).
         """
-        r, k, _ = candidates.shape
+        r, k, a_dim = candidates.shape
+        if free is None:
+            free = _all_free(a_dim)
         m = min(config.refine, k)
         st, hflat, gflat, acts, grads, seed, ga, pts = self._soft_work(k)
         out = self._soft_out(r)
@@ -360,6 +371,7 @@ class NumpyTwinCritic:
             2.0 * config.hard_loss_weight, float(config.soft_loss_weight),
             2.0 * config.action_weight, float(config.step_size), float(config.trust_radius),
             np.ascontiguousarray(low, dtype=_F32), np.ascontiguousarray(high, dtype=_F32),
+            free,
         )
         return out
 

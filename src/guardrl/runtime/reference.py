@@ -167,8 +167,12 @@ class ReferenceGuard:
         cfg = self.config
         k, m = cfg.candidates, min(cfg.refine, cfg.candidates)
         cand_np = np.empty((1, k, a_nom.shape[0]), dtype=np.float32)
+        free = None
+        if cfg.held_action_dims:
+            free = np.ones(a_nom.shape[0], dtype=np.float32)
+            free[list(cfg.held_action_dims)] = 0.0
         sample_trust_region(self.rng, a_nom.numpy()[None], cfg.trust_radius, self._low32,
-                            self._high32, out=cand_np)
+                            self._high32, out=cand_np, free=free)
         cand = torch.as_tensor(cand_np[0])
         if warm is not None:  # warm start (Sec. 6.3): the last candidate repeats Δ_prev
             cand[-1] = torch.clamp(a_nom + warm, self.low, self.high)
@@ -187,6 +191,8 @@ class ReferenceGuard:
                         + cfg.soft_loss_weight * s
                         + cfg.action_weight * ((a - a_nom) ** 2).sum(dim=1))
                 (grad,) = torch.autograd.grad(loss.sum(), a)
+            if free is not None:  # held components: no gradient step
+                grad = grad * torch.as_tensor(free)
             step = cfg.step_size * grad / (grad.norm(dim=1, keepdim=True) + 1e-8)
             pts = self._project(pts - step, a_nom)  # Eq. 4.19
         h, s, _ = _values(self.critic, phi, pts)

@@ -71,8 +71,13 @@ def sample_trust_region(
     out: np.ndarray,
     radii: np.ndarray | None = None,
     work: tuple[np.ndarray, np.ndarray] | None = None,
+    free: np.ndarray | None = None,
 ) -> np.ndarray:
     """Candidates of Eq. 4.18: uniform in the ball ``||ã - a_nom|| <= δ``, clipped to the box.
+
+    ``free`` (A,), 1 for a component the correction may move and 0 for one it holds at the
+    centre (:attr:`~guardrl.runtime.config.GuardConfig.held_action_dims`): the draw is then
+    uniform in the ball of the free components, from the same generator numbers.
 
     ``centers`` is (R, A) and ``out`` (R, K, A) float32; the direction is a normalised
     Gaussian and the radius ``δ · U^(1/A)``, which is uniform in volume. Each row draws
@@ -87,11 +92,14 @@ def sample_trust_region(
         rng.standard_normal(dtype=out.dtype.type, out=out[i])
         rng.random(dtype=out.dtype.type, out=rad[i])
     sq, norm = (np.empty_like(out), np.empty_like(rad)) if work is None else work
+    if free is not None:
+        out *= free
+        a = int(np.count_nonzero(free))
     np.multiply(out, out, out=sq)
     np.add.reduce(sq, axis=-1, out=norm)
     np.sqrt(norm, out=norm)
     np.maximum(norm, 1e-12, out=norm)
-    np.power(rad, 1.0 / a, out=rad)
+    np.power(rad, 1.0 / max(a, 1), out=rad)
     rad *= radius
     rad /= norm
     out *= rad[:, :, None]
