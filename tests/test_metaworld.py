@@ -3,6 +3,7 @@ snapshots, the z-lift gate, and smoke runs of every stage at tiny budgets."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pickle
 import warnings
@@ -289,6 +290,45 @@ def test_protocols_write_results_with_cis_and_contingency(tiny_mw_two_seeds, tmp
     if protocol == "paired" and result["rescue_instance"] is not None:
         assert result["rescue_training_seed"] == 0
         assert all(Path(f).is_file() for f in summary["figures"])
+
+
+def test_carried_rows_keep_their_episodes_and_check_the_pairing(tiny_mw_two_seeds,  # type: ignore[no-untyped-def]
+                                                                  tmp_path) -> None:
+    """``carry``: a row of an earlier result comes over with its episodes, its statistics
+    recomputed against this run's Nominal; another instance count, a Nominal that differs or
+    a row both run and carried is refused."""
+    from guardrl.errors import ConfigError
+    from guardrl.experiments.paired import PairedStage, run_paired
+
+    def stage(out: Path, methods: tuple[str, ...], **kw) -> PairedStage:  # type: ignore[no-untyped-def]
+        return PairedStage(task=TASK, run_dir=tiny_mw_two_seeds, instances=2,
+                           training_seeds=(0, 1), bootstrap=50, results_dir=out,
+                           progress=False, figures=False, methods=methods, **kw)
+
+    run_paired(stage(tmp_path / "a", ("nominal", "recovery_only")))
+    first = tmp_path / "a" / TASK / "paired.json"
+    run_paired(stage(tmp_path / "b", ("nominal", "guardrail"), carry=("recovery_only",),
+                     carry_from=first))
+    a = json.loads(first.read_text())
+    b = json.loads((tmp_path / "b" / TASK / "paired.json").read_text())
+    assert set(b["methods"]) == {"nominal", "guardrail", "recovery_only"}
+    assert b["per_episode"]["recovery_only"] == a["per_episode"]["recovery_only"]
+    assert b["methods"]["recovery_only"]["task_success"] == a["methods"]["recovery_only"][
+        "task_success"]
+    assert b["carried"]["recovery_only"]["from"] == str(first)
+    assert "episodes kept from" in (tmp_path / "b" / TASK / "paired.md").read_text()
+    with pytest.raises(ConfigError, match="instances"):
+        run_paired(dataclasses.replace(stage(tmp_path / "c", ("nominal",), carry=(
+            "recovery_only",), carry_from=first), instances=1))
+    a["per_episode"]["nominal"][0][0]["steps"] += 1
+    changed = tmp_path / "changed.json"
+    changed.write_text(json.dumps(a))
+    with pytest.raises(ConfigError, match="Nominal differs on 1 of 2"):
+        run_paired(stage(tmp_path / "d", ("nominal",), carry=("recovery_only",),
+                         carry_from=changed))
+    with pytest.raises(ConfigError, match="both run and carried"):
+        stage(tmp_path / "e", ("nominal", "recovery_only"), carry=("recovery_only",),
+              carry_from=first)
 
 
 def test_per_seed_rows_by_hand() -> None:

@@ -101,6 +101,14 @@ class PairedStage:
     """Where ``<task>/<protocol>.json`` + ``.md`` + figures go (None: the run folder)."""
     figures: bool = True
     """Replay the rescue episode and draw Figs. 5.6/5.7 (paired protocol only)."""
+    carry_from: Path | None = None
+    """An earlier result of the same protocol, instances and training seeds whose rows named
+    in :attr:`carry` are kept instead of rerun (a model this change leaves alone, such as
+    Recovery RL's). Its Nominal episodes must equal this run's, so the kept rows stay
+    paired with it; their statistics are recomputed against this run's Nominal, and the
+    result lists them under ``carried``."""
+    carry: tuple[str, ...] = ()
+    """Rows taken from :attr:`carry_from` (not also in :attr:`methods`)."""
     progress: bool = True
     """Show progress bars."""
 
@@ -114,6 +122,52 @@ class PairedStage:
         if not self.training_seeds or len(set(self.training_seeds)) != len(self.training_seeds):
             raise ConfigError("training_seeds must name at least one seed, each once, got "
                               f"{self.training_seeds!r}")
+        if bool(self.carry) != (self.carry_from is not None):
+            raise ConfigError("carry and carry_from go together: name the rows to keep and "
+                              "the result file they come from")
+        both = sorted(set(self.carry) & set(self.methods))
+        if both:
+            raise ConfigError(f"rows both run and carried: {both}")
+
+
+def carried_rows(stage: PairedStage, nominal: list[EpisodeMetrics], count: int,
+                 ) -> tuple[dict[str, list[list[EpisodeMetrics]]], dict[str, Any]]:
+    """The :attr:`PairedStage.carry` rows of :attr:`PairedStage.carry_from` as episodes, and
+    where they came from; a file of another protocol, other instances or seeds, or another
+    Nominal is a :class:`ConfigError` naming what differs."""
+    import json
+
+    if stage.carry_from is None:
+        return {}, {}
+    path = Path(stage.carry_from)
+    if not path.is_file():
+        raise ConfigError(f"carry_from: no result file at {path}")
+    earlier = json.loads(path.read_text())
+    expected = {"task": stage.task, "protocol": stage.protocol, "instances": count,
+                "training_seeds": list(stage.training_seeds)}
+    for key, value in expected.items():
+        if earlier.get(key) != value:
+            raise ConfigError(f"carry_from {path}: its {key} is {earlier.get(key)!r}, this "
+                              f"run's is {value!r}")
+    missing = [m for m in stage.carry if m not in earlier.get("per_episode", {})]
+    if missing:
+        raise ConfigError(f"carry_from {path} has no rows {missing}")
+    before = [EpisodeMetrics(**r) for r in earlier["per_episode"]["nominal"][0]]
+
+    def same(a: EpisodeMetrics, b: EpisodeMetrics) -> bool:  # clearance to float rounding
+        return (a.seed, a.task_success, a.collisions, a.steps) == (
+            b.seed, b.task_success, b.collisions, b.steps) and abs(
+            a.min_clearance - b.min_clearance) <= 1e-6
+
+    if len(before) != len(nominal) or not all(map(same, before, nominal)):
+        changed = sum(not same(a, b) for a, b in zip(before, nominal, strict=False))
+        raise ConfigError(f"carry_from {path}: its Nominal differs on {changed} of {count} "
+                          "instances, so its rows are not paired with this run's")
+    rows = {m: [[EpisodeMetrics(**r) for r in seed] for seed in earlier["per_episode"][m]]
+            for m in stage.carry}
+    source = {m: {"from": str(path), "git_commit": earlier.get("git_commit")}
+              for m in stage.carry}
+    return rows, source
 
 
 def bootstrap_ci(values: np.ndarray, resamples: int, seed: int = 0) -> tuple[float, float]:
@@ -271,10 +325,13 @@ def run_paired(stage: PairedStage) -> dict[str, Any]:
             bar.set_postfix({m[:10]: f"{np.mean([[e.task_success for e in r] for r in rows]):.2f}"
                              for m, rows in episodes.items()})
         nominal = episodes["nominal"][0]
+        kept, carried = carried_rows(stage, nominal, count)
+        episodes.update(kept)
         methods = {m: row_statistics(rows, None if m == "nominal" else nominal, stage.bootstrap)
                    for m, rows in episodes.items()}
         for m in methods:
-            methods[m]["wall_clock_seconds"] = round(method_seconds[m], 1)
+            if m not in carried:
+                methods[m]["wall_clock_seconds"] = round(method_seconds[m], 1)
         figures: list[str] = []
         out = Path(stage.results_dir) / task.name if stage.results_dir else run_dir / "evaluation"
         rescue = None
@@ -294,7 +351,7 @@ def run_paired(stage: PairedStage) -> dict[str, Any]:
               if stage.protocol == "paired" else "Meta-World/MT1 seed-0 tasks",
               "bootstrap_resamples": stage.bootstrap, "deploy": stage.deploy,
               "interval": {**INTERVAL, "reps": stage.bootstrap, **PAIRED_INTERVAL},
-              "methods": methods,
+              "methods": methods, "carried": carried,
               "rescue_instance": rescue, "rescue_training_seed": seeds[0], "figures": figures,
               # per_episode[method][s]: training seed training_seeds[s] (Nominal: one list)
               "per_episode": {m: [[dataclasses.asdict(e) for e in seed_rows] for seed_rows in rows]
@@ -535,6 +592,10 @@ def render_paired_markdown(result: dict[str, Any]) -> str:
             f"{_ci(m['task_success_change_ci'])} | {m['hard_frame_ratio_change']:+.3f} "
             f"{_ci(m['hard_frame_ratio_change_ci'])} | {c['both_succeed']} | "
             f"{c['only_nominal']} | {c['only_other']} | {c['both_fail']} |")
+    for method, source in result.get("carried", {}).items():
+        lines += ["", f"{row_title(method)}: episodes kept from `{source['from']}` (commit "
+                  f"`{source.get('git_commit')}`, the same Nominal episodes), statistics "
+                  "recomputed here."]
     lines += per_seed_table(result)
     if result.get("rescue_instance") is not None:
         lines += ["", f"Rescue episode (Figs. 5.6/5.7): instance {result['rescue_instance']}, "
