@@ -216,6 +216,23 @@ SUITES: dict[str, list[dict[str, Any]]] = {
         _row("Soft-only, calibrated, every component", "soft_only",
              '{"guard": {"held_action_dims": []}}', calibrated=True),
     ],
+    # what a calibrated correction costs the task on Meta-World: the refinement loss's
+    # λ_a / λ_S (the calibration zeroes them), the trust radius, the held gripper
+    "arm-refine": [
+        _row("Full, calibrated (λ_S = λ_a = 0)", "guardrail",
+             '{"guard": {"held_action_dims": []}}', calibrated=True),
+        _row("Full, calibrated, λ_a = 1", "guardrail",
+             '{"guard": {"held_action_dims": [], "action_weight": 1.0}}', calibrated=True),
+        _row("Full, calibrated, λ_a = 1, λ_S = 0.1 (Table B.6)", "guardrail",
+             '{"guard": {"held_action_dims": [], "action_weight": 1.0, '
+             '"soft_loss_weight": 0.1}}', calibrated=True),
+        _row("Full, calibrated, gripper held, λ_a = 1", "guardrail",
+             '{"guard": {"held_action_dims": [3], "action_weight": 1.0}}', calibrated=True),
+        _row("Full, calibrated, δ 0.25", "guardrail",
+             '{"guard": {"held_action_dims": [], "trust_radius": 0.25}}', calibrated=True),
+        _row("Soft-only, calibrated, λ_a = 1", "soft_only",
+             '{"guard": {"held_action_dims": [], "action_weight": 1.0}}', calibrated=True),
+    ],
     "arm-seeker": [
         _row("seeker: Full, calibrated", "guardrail", proposer="seeker", calibrated=True),
         _row("seeker: Recovery-only", "recovery_only", proposer="seeker"),

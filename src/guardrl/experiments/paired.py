@@ -60,7 +60,7 @@ ROW_TITLES = {
     "recovery_only": "Hard-only (Recovery only)",
     "guardrail_uncalibrated": "Ours, trained thresholds (uncalibrated)",
     "soft_only_uncalibrated": "Soft-only, trained thresholds (uncalibrated)",
-    "guardrail_all_dims": "Ours, correcting the gripper too (every action component)",
+    "guardrail_all_dims": "Ours, correcting every action component",
     "recovery_rl": "Recovery RL (training ε)",
 }
 
@@ -89,8 +89,7 @@ class PairedStage:
     """K for ``paired`` (at most the evaluation pool's 150); ``mt1_official`` uses ≤ 50."""
     methods: tuple[str, ...] = ("nominal", "guardrail", "soft_only", "recovery_only",
                                 "guardrail_uncalibrated", "soft_only_uncalibrated",
-                                "guardrail_all_dims", "recovery_rl_eps0.5",
-                                "recovery_rl_eps0.8")
+                                "recovery_rl_eps0.5", "recovery_rl_eps0.8")
     """Rows (method names of :func:`guardrl.experiments.artifacts.method_policy`)."""
     bootstrap: int = 10_000
     """Bootstrap resamples of the 95% CIs."""

@@ -167,10 +167,9 @@ METAWORLD_PRESET = TaskPreset(
         recovery_exit=0.08,
         candidates=64, projection_steps=8, trust_radius=0.5, step_size=0.05,
         hard_loss_weight=12.0, soft_loss_weight=0.1, action_weight=1.0, hinge_ratio=0.9,
-        score_soft_weight=0.1, score_distance_weight=4.0, feasibility_margin=5e-4,
-        # the soft correction leaves the gripper command as the nominal gave it
-        # (docs/presets.md#metaworld-pick-place-wall-held_action_dims)
-        held_action_dims=(3,)),
+        # the gripper stays correctable (held_action_dims=(3,) cost task success on the
+        # selection pool: docs/presets.md#metaworld-pick-place-wall-held_action_dims)
+        score_soft_weight=0.1, score_distance_weight=4.0, feasibility_margin=5e-4),
     recovery=RecoveryConfig(
         # residual 2, so Recovery can reverse a full-thrust push into the wall
         # (docs/presets.md#metaworld-pick-place-wall-recovery_scale)

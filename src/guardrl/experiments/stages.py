@@ -183,13 +183,18 @@ last bound behind the release rule (PointMaze's preset has 8)."""
 
 ALL_DIMS = "_all_dims"
 """Row suffix: deploy with a soft correction that may move every action component
-(``held_action_dims=()``, the thesis), the ablation row of Meta-World's held gripper."""
+(``held_action_dims=()``, the thesis), for a guard whose config holds some."""
+
+HALF_TRUST = "_trust0.25"
+"""Row suffix: deploy with a trust radius δ of 0.25 (Meta-World's preset and Table B.6:
+0.5), the ablation row of a smaller correction."""
 
 ROW_DEPLOYS: dict[str, dict[str, dict[str, Any]]] = {
     EXIT_RELEASE: {"guard": {"recovery_release": "exit"}},
     HANDOVER: {"guard": {"recovery_handover": HANDOVER_STEPS}},
     LONG_LOCK: {"guard": {"recovery_max_lock": 20}},
     ALL_DIMS: {"guard": {"held_action_dims": ()}},
+    HALF_TRUST: {"guard": {"trust_radius": 0.25}},
 }
 """Row-name suffixes that deploy a trained guard with config overrides (one ablation each)."""
 

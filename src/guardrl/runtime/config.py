@@ -116,10 +116,9 @@ class GuardConfig:
     """Action components the soft correction keeps at a_nom's value
     (``docs/presets.md#metaworld-pick-place-wall-held_action_dims``, not in the thesis): its
     candidates are drawn uniformly in the trust ball of the other components, and its
-    projected gradient steps (Eq. 4.19) move only those. On Meta-World the gripper command
-    (component 3) carries no wall risk, yet the critic's input includes it, and a correction
-    that eases the grip drops the object. Recovery is unchanged. () (the thesis): every
-    component."""
+    projected gradient steps (Eq. 4.19) move only those. Recovery is unchanged. () (the
+    thesis, and every preset): every component. Holding Meta-World's gripper (3,) was
+    measured and cost task success."""
     observation_latency: int = 0
     """Known observation latency k in control steps (``docs/robustness.md#delay-aware-guarding``,
     not in the thesis): the geometry shown was measured k steps ago, and the guard moves it
