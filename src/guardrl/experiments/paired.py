@@ -66,9 +66,19 @@ ROW_TITLES = {
 
 
 def row_title(method: str) -> str:
+    """The table title of a row; a variant with row-suffix overrides names them."""
+    from guardrl.experiments.stages import split_method
+
     if method.startswith("recovery_rl_eps"):
         return f"Recovery RL (ε={method.removeprefix('recovery_rl_eps')})"
-    return ROW_TITLES.get(method, method)
+    if method in ROW_TITLES:
+        return ROW_TITLES[method]
+    variant, calibrated, deploy = split_method(method)
+    if variant not in ROW_TITLES or not deploy.get("guard"):
+        return method
+    changes = ", ".join(f"{k} {list(v) if isinstance(v, tuple) else v}"
+                        for k, v in sorted(deploy["guard"].items()))
+    return f"{ROW_TITLES[variant]}, {changes}{'' if calibrated else ', uncalibrated'}"
 
 
 @dataclass(frozen=True)
