@@ -357,6 +357,17 @@ def test_per_seed_rows_by_hand() -> None:
         "guardrail": [[ep(0, True, 0, 10, 1)]]}}) == []
 
 
+
+def test_row_titles_name_suffix_overrides() -> None:
+    from guardrl.experiments.paired import row_title
+
+    assert row_title("guardrail") == "Ours (full guardrail)"
+    assert row_title("guardrail_trust0.25") == "Ours (full guardrail), trust_radius 0.25"
+    assert row_title("soft_only_trust0.25_uncalibrated").endswith("0.25, uncalibrated")
+    assert row_title("recovery_rl_eps0.8") == "Recovery RL (ε=0.8)"
+    assert row_title("something_else") == "something_else"
+
+
 def test_paired_stage_rejects_empty_or_repeated_training_seeds() -> None:
     from guardrl.errors import ConfigError
     from guardrl.experiments.paired import PairedStage
