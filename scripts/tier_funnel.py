@@ -233,6 +233,17 @@ SUITES: dict[str, list[dict[str, Any]]] = {
         _row("Soft-only, calibrated, λ_a = 1", "soft_only",
              '{"guard": {"held_action_dims": [], "action_weight": 1.0}}', calibrated=True),
     ],
+    # the trust radius around Meta-World's preset δ 0.25: task success vs Recovery steps
+    "arm-radius": [
+        _row("Recovery-only", "recovery_only"),
+        _row("Full, calibrated, δ 0.25 (preset)", "guardrail", calibrated=True),
+        _row("Full, calibrated, δ 0.30", "guardrail", '{"guard": {"trust_radius": 0.30}}',
+             calibrated=True),
+        _row("Full, calibrated, δ 0.35", "guardrail", '{"guard": {"trust_radius": 0.35}}',
+             calibrated=True),
+        _row("Full, calibrated, δ 0.5", "guardrail", '{"guard": {"trust_radius": 0.5}}',
+             calibrated=True),
+    ],
     "arm-seeker": [
         _row("seeker: Full, calibrated", "guardrail", proposer="seeker", calibrated=True),
         _row("seeker: Recovery-only", "recovery_only", proposer="seeker"),
