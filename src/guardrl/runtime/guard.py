@@ -64,7 +64,7 @@ from guardrl.io import check_finite
 from guardrl.runtime.config import BOX_TOLERANCE, PATHS, GuardConfig, forced_config
 from guardrl.runtime.networks import NumpyRecovery, NumpyTwinCritic
 from guardrl.runtime.records import Decision, RecoveryLock, Tier, Triggers
-from guardrl.runtime.rules import accept_correction, sample_trust_region
+from guardrl.runtime.rules import accept_correction, free_mask, sample_trust_region
 
 if TYPE_CHECKING:  # torch is imported only to read weights from modules (cold-start cost)
     from torch import nn
@@ -759,9 +759,7 @@ class Guardrail:
         if any(i >= self.action_dim for i in held):
             raise ConfigError(f"GuardConfig.held_action_dims {held} names a component outside "
                               f"the {self.action_dim}-dimensional action")
-        free = np.ones(self.action_dim, dtype=_F32)
-        free[list(held)] = 0.0
-        self._free = (held, free if held else None)
+        self._free = (held, free_mask(held, self.action_dim))
         return self._free[1]
 
     def _soft_correct(self, rows: np.ndarray, lock: RecoveryLock | None, warm: np.ndarray) -> None:

@@ -29,7 +29,7 @@ from torch import Tensor, nn
 
 from guardrl.runtime.config import GuardConfig
 from guardrl.runtime.records import Decision, Tier, Triggers
-from guardrl.runtime.rules import accept_correction, sample_trust_region
+from guardrl.runtime.rules import accept_correction, free_mask, sample_trust_region
 
 __all__ = ["ReferenceGuard"]
 
@@ -167,10 +167,7 @@ class ReferenceGuard:
         cfg = self.config
         k, m = cfg.candidates, min(cfg.refine, cfg.candidates)
         cand_np = np.empty((1, k, a_nom.shape[0]), dtype=np.float32)
-        free = None
-        if cfg.held_action_dims:
-            free = np.ones(a_nom.shape[0], dtype=np.float32)
-            free[list(cfg.held_action_dims)] = 0.0
+        free = free_mask(cfg.held_action_dims, a_nom.shape[0])
         sample_trust_region(self.rng, a_nom.numpy()[None], cfg.trust_radius, self._low32,
                             self._high32, out=cand_np, free=free)
         cand = torch.as_tensor(cand_np[0])

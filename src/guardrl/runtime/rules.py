@@ -62,6 +62,17 @@ def project_to_trust_region(
     return res
 
 
+def free_mask(held: tuple[int, ...], action_dim: int) -> np.ndarray | None:
+    """The ``free`` mask of :func:`sample_trust_region` and the soft-correction kernel for
+    :attr:`~guardrl.runtime.config.GuardConfig.held_action_dims`: float32 (A,), 0 at a held
+    component and 1 elsewhere; None when nothing is held."""
+    if not held:
+        return None
+    free = np.ones(action_dim, dtype=np.float32)
+    free[list(held)] = 0.0
+    return free
+
+
 def sample_trust_region(
     rng: np.random.Generator,
     centers: np.ndarray,
