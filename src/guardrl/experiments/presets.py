@@ -165,9 +165,9 @@ METAWORLD_PRESET = TaskPreset(
         # released 3 cm beyond δ_enter; the table gives none
         # (docs/presets.md#metaworld-pick-place-wall-recovery_exit)
         recovery_exit=0.08,
-        # δ 0.25, half Table B.6's 0.5: with the calibration's λ_a = 0 full-radius
+        # δ 0.30, not Table B.6's 0.5: with the calibration's λ_a = 0 full-radius
         # corrections cost task success (docs/presets.md#metaworld-pick-place-wall-trust_radius)
-        candidates=64, projection_steps=8, trust_radius=0.25, step_size=0.05,
+        candidates=64, projection_steps=8, trust_radius=0.30, step_size=0.05,
         hard_loss_weight=12.0, soft_loss_weight=0.1, action_weight=1.0, hinge_ratio=0.9,
         # the gripper stays correctable (held_action_dims=(3,) cost task success on the
         # selection pool: docs/presets.md#metaworld-pick-place-wall-held_action_dims)
