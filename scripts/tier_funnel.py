@@ -233,7 +233,8 @@ SUITES: dict[str, list[dict[str, Any]]] = {
         _row("Soft-only, calibrated, λ_a = 1", "soft_only",
              '{"guard": {"held_action_dims": [], "action_weight": 1.0}}', calibrated=True),
     ],
-    # the trust radius around Meta-World's preset δ 0.25: task success vs Recovery steps
+    # the trust radius around Meta-World's δ 0.25 (the preset until 7c1ea5d): task success vs
+    # Recovery steps
     "arm-radius": [
         _row("Recovery-only", "recovery_only"),
         _row("Full, calibrated, δ 0.25 (preset)", "guardrail", calibrated=True),
@@ -243,6 +244,17 @@ SUITES: dict[str, list[dict[str, Any]]] = {
              calibrated=True),
         _row("Full, calibrated, δ 0.5", "guardrail", '{"guard": {"trust_radius": 0.5}}',
              calibrated=True),
+    ],
+    # wider radii and the settled release around Meta-World's preset δ 0.30
+    "arm-radius-wide": [
+        _row("Recovery-only", "recovery_only"),
+        _row("Full, calibrated, δ 0.30 (preset)", "guardrail", calibrated=True),
+        _row("Full, calibrated, δ 0.35", "guardrail", '{"guard": {"trust_radius": 0.35}}',
+             calibrated=True),
+        _row("Full, calibrated, δ 0.40", "guardrail", '{"guard": {"trust_radius": 0.40}}',
+             calibrated=True),
+        _row("Full, calibrated, settled release", "guardrail", "settled", calibrated=True),
+        _row("Recovery-only, settled release", "recovery_only", "settled"),
     ],
     "arm-seeker": [
         _row("seeker: Full, calibrated", "guardrail", proposer="seeker", calibrated=True),
