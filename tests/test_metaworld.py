@@ -364,6 +364,8 @@ def test_row_titles_name_suffix_overrides() -> None:
     assert row_title("guardrail") == "Ours (full guardrail)"
     assert row_title("guardrail_trust0.25") == "Ours (full guardrail), trust_radius 0.25"
     assert row_title("soft_only_trust0.25_uncalibrated").endswith("0.25, uncalibrated")
+    assert row_title("recovery_only_settled_release") == \
+        "Hard-only (Recovery only), recovery_release settled"
     assert row_title("recovery_rl_eps0.8") == "Recovery RL (ε=0.8)"
     assert row_title("something_else") == "something_else"
 

@@ -186,8 +186,12 @@ ALL_DIMS = "_all_dims"
 (``held_action_dims=()``, the thesis), for a guard whose config holds some."""
 
 HALF_TRUST = "_trust0.25"
-"""Row suffix: deploy with a trust radius δ of 0.25 (Meta-World's preset and Table B.6:
+"""Row suffix: deploy with a trust radius δ of 0.25 (Meta-World's preset: 0.30, Table B.6:
 0.5), the ablation row of a smaller correction."""
+
+SETTLED_RELEASE = "_settled_release"
+"""Row suffix: deploy with the motion-and-risk Recovery release (``recovery_release=
+"settled"``, PointMaze's preset) on a task whose preset releases at the exit clearance."""
 
 ROW_DEPLOYS: dict[str, dict[str, dict[str, Any]]] = {
     EXIT_RELEASE: {"guard": {"recovery_release": "exit"}},
@@ -195,6 +199,7 @@ ROW_DEPLOYS: dict[str, dict[str, dict[str, Any]]] = {
     LONG_LOCK: {"guard": {"recovery_max_lock": 20}},
     ALL_DIMS: {"guard": {"held_action_dims": ()}},
     HALF_TRUST: {"guard": {"trust_radius": 0.25}},
+    SETTLED_RELEASE: {"guard": {"recovery_release": "settled"}},
 }
 """Row-name suffixes that deploy a trained guard with config overrides (one ablation each)."""
 
