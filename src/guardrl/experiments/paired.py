@@ -344,7 +344,8 @@ def run_paired(stage: PairedStage) -> dict[str, Any]:
         figures: list[str] = []
         out = Path(stage.results_dir) / task.name if stage.results_dir else run_dir / "evaluation"
         rescue = None
-        if stage.figures and stage.protocol == "paired" and "guardrail" in episodes:
+        # the rescue figures replay the Full guard, so only a run that ran it draws them
+        if stage.figures and stage.protocol == "paired" and "guardrail" in policies[0]:
             rescue = _rescue_index(nominal, episodes["guardrail"][0])
             if rescue is not None:
                 data = _rescue_replay(task, env, {"nominal": nominal_policy, **policies[0]},
