@@ -256,6 +256,32 @@ SUITES: dict[str, list[dict[str, Any]]] = {
         _row("Full, calibrated, settled release", "guardrail", "settled", calibrated=True),
         _row("Recovery-only, settled release", "recovery_only", "settled"),
     ],
+    # what Full's extra steps on PointMaze come from (the trust radius, the score's distance
+    # weight w_d, the Recovery lock) on the guards of guardrl reproduce, calibrated
+    "maze-steps": [
+        _row("nominal", "nominal"),
+        _row("Recovery-only", "recovery_only", calibrated=True),
+        _row("Soft-only (preset)", "soft_only", calibrated=True),
+        _row("Full (preset)", "guardrail", calibrated=True),
+        _row("Full, δ 0.40", "guardrail", '{"guard": {"trust_radius": 0.40}}', calibrated=True),
+        _row("Full, δ 0.30", "guardrail", '{"guard": {"trust_radius": 0.30}}', calibrated=True),
+        _row("Soft-only, δ 0.40", "soft_only", '{"guard": {"trust_radius": 0.40}}',
+             calibrated=True),
+        _row("Full, w_d 8", "guardrail", '{"guard": {"score_distance_weight": 8.0}}',
+             calibrated=True),
+        _row("Full, max lock 6", "guardrail", '{"guard": {"recovery_max_lock": 6}}',
+             calibrated=True),
+    ],
+    # the guards trained with the settled release (Meta-World's variant cell settled-40000)
+    # against the same guards deployed with the thesis's exit release
+    "arm-release": [
+        _row("Recovery-only, as trained", "recovery_only"),
+        _row("Full, calibrated, as trained", "guardrail", calibrated=True),
+        _row("Recovery-only, exit release", "recovery_only",
+             '{"guard": {"recovery_release": "exit"}}'),
+        _row("Full, calibrated, exit release", "guardrail",
+             '{"guard": {"recovery_release": "exit"}}', calibrated=True),
+    ],
     "arm-seeker": [
         _row("seeker: Full, calibrated", "guardrail", proposer="seeker", calibrated=True),
         _row("seeker: Recovery-only", "recovery_only", proposer="seeker"),

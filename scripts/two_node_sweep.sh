@@ -7,9 +7,12 @@
 #   scripts/two_node_sweep.sh [WORK_DIR]          (about a minute on 2 cores)
 #
 # Needs the cluster extra (pip install -e '.[cluster]'). Environment: BIN (default .venv/bin),
-# PORT (the head's GCS port; default a free one). Leaves in WORK_DIR (default a new
+# PORT (the head's GCS port; default a free one), RAY_TEMP_DIR (both nodes' --temp-dir; default
+# Ray's /tmp/ray, set it when another Ray instance runs on the machine). Leaves in WORK_DIR (default a new
 # /tmp/guardrl-two-node.XXXXXX): runs/ (run folders, runs/pointmaze-medium/logs/ per stage),
-# sweeps/two-node.json (the record), head.log and worker.log (the two `ray start`s).
+# head.log and worker.log (the two `ray start`s), and the record RESULTS_DIR/sweeps/two-node.json
+# (RESULTS_DIR defaults to WORK_DIR; RESULTS_DIR=results writes the committed
+# results/sweeps/two-node.json).
 #
 # Teardown never uses `ray stop`, which ends every Ray process on the machine: each node is
 # started with `ray start --block`, which stays in the foreground as the parent of its
@@ -26,6 +29,9 @@ mkdir -p "$WORK"
 WORK=$(cd "$WORK" && pwd)
 PORT=${PORT:-$("$BIN/python" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')}
 ADDRESS=127.0.0.1:$PORT
+RESULTS_DIR=${RESULTS_DIR:-$WORK}
+TEMP=()
+if [[ -n "${RAY_TEMP_DIR:-}" ]]; then TEMP=(--temp-dir="$RAY_TEMP_DIR"); fi
 
 PIDS=()
 teardown() {
@@ -61,19 +67,19 @@ EOF
 }
 
 echo "two_node_sweep: head at $ADDRESS, work folder $WORK"
-"$BIN/ray" start --head --port="$PORT" --num-cpus=1 --include-dashboard=false --block \
+"$BIN/ray" start --head --port="$PORT" --num-cpus=1 --include-dashboard=false --block "${TEMP[@]}" \
     > "$WORK/head.log" 2>&1 &
 PIDS+=($!)
 # Ray 2.60 authenticates every connection with a token (~/.ray/auth_token, which the head
 # writes when there is none); the other node and the drivers must be told to send it.
 export RAY_AUTH_MODE=${RAY_AUTH_MODE:-token}
 wait_for_nodes 1
-"$BIN/ray" start --address="$ADDRESS" --num-cpus=1 --block > "$WORK/worker.log" 2>&1 &
+"$BIN/ray" start --address="$ADDRESS" --num-cpus=1 --block "${TEMP[@]}" > "$WORK/worker.log" 2>&1 &
 PIDS+=($!)
 wait_for_nodes 2
 
 OMP_NUM_THREADS=1 "$BIN/guardrl" sweep pointmaze-medium --address "$ADDRESS" \
-    --name two-node --runs-root "$WORK/runs" --results-dir "$WORK" --no-progress \
+    --name two-node --runs-root "$WORK/runs" --results-dir "$RESULTS_DIR" --no-progress \
     --seeds 0 1 --online-steps 300 --episodes 1 --methods nominal guardrail \
     --overrides collect.collect.steps=1500 collect.collect.episode_steps=150 \
         nominal.bc.demo_episodes=3 nominal.bc.epochs=2 nominal.eval_episodes=0 \
@@ -82,7 +88,7 @@ OMP_NUM_THREADS=1 "$BIN/guardrl" sweep pointmaze-medium --address "$ADDRESS" \
         online.online.recovery_pretrain=5 online.online.checkpoint_every=100 \
         online.guard.candidates=16 online.recovery.hidden_dim=16 calibrate.episodes=2
 
-"$BIN/python" - "$WORK/sweeps/two-node.json" <<'EOF'
+"$BIN/python" - "$RESULTS_DIR/sweeps/two-node.json" <<'EOF'
 import json
 import sys
 
