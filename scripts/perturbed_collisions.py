@@ -18,6 +18,11 @@ pool::
     python scripts/perturbed_collisions.py pointmaze-medium \\
         runs/sweeps/medium-30k/pointmaze-medium/default-30000 100 --training-seed 0 \\
         --methods guardrail guardrail_exit_release_handover
+
+``--clean`` runs the same rows without pushes (task time, Recovery steps). ``--release-clearance
+X``, an experiment outside the guard, lets the settled release (``recovery_release =
+"settled"``) end a lock only at a clearance of at least X (it patches
+:meth:`Guardrail._settled` in this process).
 """
 
 from __future__ import annotations
@@ -103,28 +108,48 @@ class Recorder:
         return action
 
 
+def patch_settled(clearance: float) -> None:
+    """Make the settled release of :class:`Guardrail` also need ``d_obs >= clearance``."""
+    from guardrl.runtime.guard import Guardrail
+
+    settled = Guardrail._settled
+
+    def at_clearance(self: Guardrail, n: int, lock: Any, clr: list[float],
+                     app: list[float]) -> set[int]:
+        return {i for i in settled(self, n, lock, clr, app) if clr[i] >= clearance}
+
+    Guardrail._settled = at_clearance  # type: ignore[method-assign]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     add_run_arguments(parser)
     parser.add_argument("--methods", nargs="+", default=["guardrail"])
     parser.add_argument("--after", type=int, default=10,
                         help="a release this many steps or fewer before counts")
+    parser.add_argument("--clean", action="store_true", help="no pushes")
+    parser.add_argument("--release-clearance", type=float, default=None,
+                        help="the settled release needs at least this clearance")
     args = parser.parse_args()
+    if args.release_clearance is not None:
+        patch_settled(args.release_clearance)
     task, env, low, high, _nominal = open_run(args)
     make_nominal = run_nominal_factory(task, args.run_dir)
-    cfg = PerturbationConfig()
+    cfg = PerturbationConfig(perturbations=0) if args.clean else PerturbationConfig()
     seeds = [args.seed_base + i for i in range(args.episodes)]
     out: dict[str, Any] = {"command": " ".join(["python", *sys.argv]),
-                           "seeds": [seeds[0], seeds[-1]], "rows": {}}
+                           "seeds": [seeds[0], seeds[-1]], "clean": args.clean,
+                           "release_clearance": args.release_clearance, "rows": {}}
     for method in args.methods:
         inner = method_policy(task, env, method, args.run_dir, args.training_seed, make_nominal)
         policy = PerturbedPolicy(task, env, inner, cfg, seed=0)
         recorder = Recorder(policy, low, high)
         frames: list[dict[str, Any]] = []
         episodes_hit = 0
+        metrics = []
         for seed in seeds:
             trace: list[dict[str, Any]] = []
-            run_episode(task, env, recorder, seed, trace=trace)
+            metrics.append(run_episode(task, env, recorder, seed, trace=trace))
             for step, (share, v_app) in zip(trace, recorder.steps, strict=False):
                 step["braking"], step["approach_speed"] = share, v_app
             rows = classify(trace, policy.schedule, cfg, args.after)
@@ -134,6 +159,9 @@ def main() -> None:
         braking = [f["braking"] for f in free if f["tier"] == "recovery"]
         summary = {
             "episodes": len(seeds), "episodes_with_hard_frames": episodes_hit,
+            "task_success": float(np.mean([m.task_success for m in metrics])),
+            "mean_steps": float(np.mean([m.steps for m in metrics])),
+            "recovery_steps": float(np.mean([m.recovery_steps for m in metrics])),
             "hard_frames": len(frames),
             "by_phase": dict(collections.Counter(f["phase"] for f in frames)),
             "unforced_by_tier": dict(collections.Counter(f["tier"] for f in free)),
