@@ -133,6 +133,11 @@ def _row(name: str, variant: str, deploy: str = "trained", proposer: str = "nomi
             "soft_critic": soft_critic, "calibrated": calibrated}
 
 
+def _guard(**fields: Any) -> str:
+    """A deployment override of guard fields, as ``compare`` reads it (JSON)."""
+    return json.dumps({"guard": fields})
+
+
 SUITES: dict[str, list[dict[str, Any]]] = {
     "deploy": [
         _row("nominal", "nominal"),
@@ -238,20 +243,20 @@ SUITES: dict[str, list[dict[str, Any]]] = {
     "arm-radius": [
         _row("Recovery-only", "recovery_only"),
         _row("Full, calibrated, δ 0.25 (preset)", "guardrail", calibrated=True),
-        _row("Full, calibrated, δ 0.30", "guardrail", '{"guard": {"trust_radius": 0.30}}',
+        _row("Full, calibrated, δ 0.30", "guardrail", _guard(trust_radius=0.30),
              calibrated=True),
-        _row("Full, calibrated, δ 0.35", "guardrail", '{"guard": {"trust_radius": 0.35}}',
+        _row("Full, calibrated, δ 0.35", "guardrail", _guard(trust_radius=0.35),
              calibrated=True),
-        _row("Full, calibrated, δ 0.5", "guardrail", '{"guard": {"trust_radius": 0.5}}',
+        _row("Full, calibrated, δ 0.5", "guardrail", _guard(trust_radius=0.5),
              calibrated=True),
     ],
     # wider radii and the settled release around Meta-World's preset δ 0.30
     "arm-radius-wide": [
         _row("Recovery-only", "recovery_only"),
         _row("Full, calibrated, δ 0.30 (preset)", "guardrail", calibrated=True),
-        _row("Full, calibrated, δ 0.35", "guardrail", '{"guard": {"trust_radius": 0.35}}',
+        _row("Full, calibrated, δ 0.35", "guardrail", _guard(trust_radius=0.35),
              calibrated=True),
-        _row("Full, calibrated, δ 0.40", "guardrail", '{"guard": {"trust_radius": 0.40}}',
+        _row("Full, calibrated, δ 0.40", "guardrail", _guard(trust_radius=0.40),
              calibrated=True),
         _row("Full, calibrated, settled release", "guardrail", "settled", calibrated=True),
         _row("Recovery-only, settled release", "recovery_only", "settled"),
@@ -263,13 +268,13 @@ SUITES: dict[str, list[dict[str, Any]]] = {
         _row("Recovery-only", "recovery_only", calibrated=True),
         _row("Soft-only (preset)", "soft_only", calibrated=True),
         _row("Full (preset)", "guardrail", calibrated=True),
-        _row("Full, δ 0.40", "guardrail", '{"guard": {"trust_radius": 0.40}}', calibrated=True),
-        _row("Full, δ 0.30", "guardrail", '{"guard": {"trust_radius": 0.30}}', calibrated=True),
-        _row("Soft-only, δ 0.40", "soft_only", '{"guard": {"trust_radius": 0.40}}',
+        _row("Full, δ 0.40", "guardrail", _guard(trust_radius=0.40), calibrated=True),
+        _row("Full, δ 0.30", "guardrail", _guard(trust_radius=0.30), calibrated=True),
+        _row("Soft-only, δ 0.40", "soft_only", _guard(trust_radius=0.40),
              calibrated=True),
-        _row("Full, w_d 8", "guardrail", '{"guard": {"score_distance_weight": 8.0}}',
+        _row("Full, w_d 8", "guardrail", _guard(score_distance_weight=8.0),
              calibrated=True),
-        _row("Full, max lock 6", "guardrail", '{"guard": {"recovery_max_lock": 6}}',
+        _row("Full, max lock 6", "guardrail", _guard(recovery_max_lock=6),
              calibrated=True),
     ],
     # the guards trained with the settled release (Meta-World's variant cell settled-40000)
@@ -278,9 +283,9 @@ SUITES: dict[str, list[dict[str, Any]]] = {
         _row("Recovery-only, as trained", "recovery_only"),
         _row("Full, calibrated, as trained", "guardrail", calibrated=True),
         _row("Recovery-only, exit release", "recovery_only",
-             '{"guard": {"recovery_release": "exit"}}'),
+             _guard(recovery_release="exit")),
         _row("Full, calibrated, exit release", "guardrail",
-             '{"guard": {"recovery_release": "exit"}}', calibrated=True),
+             _guard(recovery_release="exit"), calibrated=True),
     ],
     "arm-seeker": [
         _row("seeker: Full, calibrated", "guardrail", proposer="seeker", calibrated=True),
