@@ -5,6 +5,7 @@
     guardrl train-nominal TASK [--flags]  nominal (BC, or SAC+HER on Panda), frozen, evaluated
     guardrl evaluate-nominal TASK         re-evaluate a saved nominal on held-out seeds
     guardrl train-critic TASK [--flags]   offline dual-head safety critic + quality report
+    guardrl critic-quality TASK           re-report a trained critic's held-out quality
     guardrl train-guard TASK [--flags]    online guardrail learning (resumable)
     guardrl train-recovery-rl TASK        the Recovery RL baseline (Table C.2)
     guardrl evaluate TASK [--flags]       Nominal, guard variants, DWA, Recovery RL rows
@@ -52,6 +53,13 @@ def _stages() -> dict[str, tuple[Callable[[str], Any], Callable[[Any], dict[str,
                           "freeze it and evaluate it."),
         "train-critic": (presets.critic_stage, pipeline.run_train_critic,
                          "Train the offline dual-head safety critic and report its quality."),
+        "critic-quality": (presets.critic_quality_stage, pipeline.run_critic_quality,
+                           "Re-report the held-out quality (AUROC, calibration) of the offline "
+                           "critic already trained in RUN_DIR/critic (critic.pt, and "
+                           "shuffled.pt if present) without retraining it: the same held-out "
+                           "episodes as train-critic (its seed, holdout fraction and event "
+                           "horizon), written to RUN_DIR/critic/quality.json and "
+                           "RESULTS_DIR/TASK/critic_quality.json + .md."),
         "train-guard": (presets.online_stage, pipeline.run_train_guard,
                         "Online guardrail learning (critic + Recovery Actor), resumable."),
         "evaluate": (presets.evaluate_stage, pipeline.run_evaluate,

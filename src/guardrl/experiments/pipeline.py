@@ -1,5 +1,5 @@
-"""The pipeline stages behind the CLI: collect, train-nominal, train-critic, train-guard,
-evaluate, bench-latency, train-recovery-rl.
+"""The pipeline stages behind the CLI: collect, train-nominal, train-critic, critic-quality,
+train-guard, evaluate, bench-latency, train-recovery-rl.
 
 Each stage takes its frozen config dataclass (:mod:`guardrl.experiments.stages`), reads its
 inputs from the task's run folder (:mod:`guardrl.experiments.artifacts`), writes its
@@ -35,6 +35,7 @@ from guardrl.experiments.stages import (
     CalibrateTriggersStage,
     CollectStage,
     CounterfactualStage,
+    CriticQualityStage,
     CriticStage,
     EvaluateStage,
     LatencyStage,
@@ -187,12 +188,10 @@ def run_train_critic(stage: CriticStage) -> dict[str, Any]:
             f"{task.feature_dim} features {task.feature_names}"
         )
     out = Path(stage.run_dir) / "critic"
-    data = load_dataset(Path(stage.run_dir) / "dataset")
-    rng = seed_everything(stage.critic.seed)
-    train, test = data.split_by_episode(1.0 - stage.holdout_fraction, rng)
+    train, test = critic_split(stage)
     clock = Stopwatch()
     write_run_record(out, stage)
-    results: dict[str, Any] = {}
+    critics: dict[str, SafetyCritic] = {}
     variants = [("critic", train.critic_arrays())]
     if stage.shuffled_control:
         arrays = dict(train.critic_arrays())
@@ -207,7 +206,31 @@ def run_train_critic(stage: CriticStage) -> dict[str, Any]:
         save_critic(out / f"{name}.pt", critic, extra={"task": task.name, "labels": name,
                                                      "feature_names": list(task.feature_names)})
         (out / f"{name}_training.pt").unlink(missing_ok=True)
-        results[name] = critic_quality(critic, test, stage.event_horizon)
+        critics[name] = critic
+    return report_critic_quality(stage, critics, (train, test), clock)
+
+
+def critic_split(stage: CriticStage) -> tuple[OfflineDataset, OfflineDataset]:
+    """``(train, held-out)``: ``run_dir/dataset`` split by episode, ``holdout_fraction`` of
+    the episodes held out, seeded by ``stage.critic.seed`` (same seed, same episodes)."""
+    data = load_dataset(Path(stage.run_dir) / "dataset")
+    rng = seed_everything(stage.critic.seed)
+    return data.split_by_episode(1.0 - stage.holdout_fraction, rng)
+
+
+def report_critic_quality(stage: CriticStage, critics: dict[str, SafetyCritic],
+                          split: tuple[OfflineDataset, OfflineDataset] | None = None,
+                          clock: Stopwatch | None = None) -> dict[str, Any]:
+    """The held-out quality report of ``critics`` (``{"critic": ..., "shuffled": ...}``):
+    :func:`critic_quality` of each on the held-out part of :func:`critic_split` (or of
+    ``split`` when the caller already has it), written to ``run_dir/critic/quality.json``
+    and, with ``stage.results_dir``, to ``<results>/<task>/critic_quality.json`` + ``.md``.
+    ``wall_clock_seconds`` counts from ``clock`` (default: now). Returns the summary."""
+    clock = clock or Stopwatch()
+    train, test = split if split is not None else critic_split(stage)
+    out = Path(stage.run_dir) / "critic"
+    results = {name: critic_quality(critic, test, stage.event_horizon)
+               for name, critic in critics.items()}
     summary = {"checkpoint": str(out / "critic.pt"), "train_transitions": len(train),
                "heldout_transitions": len(test), "event_horizon": stage.event_horizon,
                "wall_clock_seconds": round(clock.seconds, 2), "quality": results}
@@ -215,12 +238,50 @@ def run_train_critic(stage: CriticStage) -> dict[str, Any]:
     if stage.results_dir is not None:
         from guardrl.evaluation.report import write_results
 
-        write_results(Path(stage.results_dir) / task.name / "critic_quality.json", {
-            **result_header(clock.seconds), "task": task.name, "protocol": "critic_quality",
+        write_results(Path(stage.results_dir) / stage.task / "critic_quality.json", {
+            **result_header(clock.seconds), "task": stage.task, "protocol": "critic_quality",
             **summary,
         })
     return summary
 
+
+def run_critic_quality(stage: CriticQualityStage) -> dict[str, Any]:
+    """Re-report the held-out quality of the critic in ``run_dir/critic`` without
+    retraining it: the same split (the checkpoint's seed; holdout fraction, event horizon
+    and shuffled control as recorded in ``critic/config.json``), the same two files."""
+    import json
+
+    from guardrl.errors import ArtifactError
+    from guardrl.training.critic import load_critic
+
+    git_commit()  # pin the provenance stamp to the code this report started from
+    clock = Stopwatch()
+    task = make_task(stage.task)
+    run_dir = Path(stage.run_dir)
+    out = run_dir / "critic"
+    critic, extra = load_critic(out / "critic.pt")  # ArtifactError naming the path if missing
+    if extra.get("task", task.name) != task.name:
+        raise ArtifactError(f"critic checkpoint {out / 'critic.pt'} was trained for task "
+                            f"{extra['task']!r}, not {task.name!r}")
+    recorded: dict[str, Any] = {}
+    if (out / "config.json").is_file():
+        try:
+            recorded = json.loads((out / "config.json").read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ArtifactError(f"{out / 'config.json'} is unreadable or truncated: "
+                                f"{exc}") from exc
+    trained = CriticStage(task=task.name, run_dir=run_dir, critic=critic.config,
+                          results_dir=stage.results_dir, progress=False)
+    trained = dataclasses.replace(trained, **{
+        k: recorded[k] for k in ("holdout_fraction", "event_horizon", "shuffled_control")
+        if k in recorded})
+    if not (run_dir / "dataset").exists():  # fail before anything is written
+        raise ArtifactError(f"no dataset at {run_dir / 'dataset'}; the held-out split is "
+                            "drawn from the dataset the critic was trained on")
+    critics = {"critic": critic}
+    if trained.shuffled_control and (out / "shuffled.pt").is_file():
+        critics["shuffled"] = load_critic(out / "shuffled.pt")[0]
+    return report_critic_quality(trained, critics, clock=clock)
 
 
 

@@ -24,6 +24,7 @@ from guardrl.experiments.stages import (
     CalibrateTriggersStage,
     CollectStage,
     CounterfactualStage,
+    CriticQualityStage,
     CriticStage,
     EvaluateStage,
     LatencyStage,
@@ -237,6 +238,11 @@ def critic_config(task_name: str) -> CriticConfig:
 def critic_stage(task_name: str) -> CriticStage:
     return CriticStage(task=task_name, run_dir=RUNS / task_name,
                        critic=critic_config(task_name), results_dir=RESULTS)
+
+
+def critic_quality_stage(task_name: str) -> CriticQualityStage:
+    """Re-report a trained critic's held-out quality (the split and horizon of train-critic)."""
+    return CriticQualityStage(task=task_name, run_dir=RUNS / task_name, results_dir=RESULTS)
 
 
 def online_stage(task_name: str) -> OnlineStage:

@@ -91,6 +91,25 @@ class CriticStage:
 
 
 @dataclass(frozen=True)
+class CriticQualityStage:
+    """``guardrl critic-quality TASK``: re-report the held-out quality of an already
+    trained offline critic (and its shuffled-label control) without retraining it.
+
+    Loads ``run_dir/critic/critic.pt`` (and ``shuffled.pt`` if present), splits
+    ``run_dir/dataset`` exactly as ``guardrl train-critic`` did (the checkpoint's seed, the
+    holdout fraction and event horizon recorded in ``run_dir/critic/config.json``, else
+    the train-critic preset's), and rewrites ``run_dir/critic/quality.json``."""
+
+    task: str
+    """Task name."""
+    run_dir: Path
+    """Run folder; reads ``run_dir/dataset`` and ``run_dir/critic/`` (critic.pt, shuffled.pt,
+    config.json), rewrites ``run_dir/critic/quality.json``."""
+    results_dir: Path | None = None
+    """Where to write ``<task>/critic_quality.json`` + ``.md`` (None: only the run folder)."""
+
+
+@dataclass(frozen=True)
 class OnlineStage:
     """``guardrl train-guard TASK``: online guardrail learning from the offline critic."""
 
