@@ -11,6 +11,9 @@ collision rate, task success, Recovery steps per episode.
     python scripts/sensing_select.py panda-reach-obstacle runs/panda-reach-obstacle 60 \\
         --sigma 0.005 0.01 0.02 --spec 0.01 --gains 0.35 0.2 --margins 2 \
         --away filter raw --out results/ablations/sensing/panda-reach-obstacle.json
+
+``--gates`` sets the innovation gate (``Sensing(gate=...)``, in standard deviations, or
+``off``); the default is the library's 3.
 """
 
 from __future__ import annotations
@@ -47,6 +50,8 @@ def main() -> None:
                         help="filter ĝ with the clearance, or use it as measured")
     parser.add_argument("--adaptive", nargs="+", choices=("off", "on"), default=["off"],
                         help="grow the margin with the noise level the innovations show")
+    parser.add_argument("--gates", nargs="+", default=["3"],
+                        help="innovation gates (standard deviations; 'off': none)")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
     task, env, low, high, _ = open_run(args)
@@ -57,7 +62,7 @@ def main() -> None:
     rows: list[dict[str, Any]] = []
 
     def run(sigma: float, gain: float | None, margin: float, away: str = "filter",
-            adaptive: str = "off") -> dict[str, Any]:
+            adaptive: str = "off", gate: str = "off") -> dict[str, Any]:
         spec = sigma if args.spec is None else args.spec
 
         def make_policy(env: Any) -> Any:
@@ -68,13 +73,15 @@ def main() -> None:
             if gain is not None:
                 policy.sensing = Sensing(task, noise=spec, gain=gain, margin=margin,
                                          filter_away=away == "filter",
-                                         adaptive=adaptive == "on")
+                                         adaptive=adaptive == "on",
+                                         gate=None if gate == "off" else float(gate))
             return policy
 
         summary, _ = evaluate_policy(task, make_policy, seeds, progress=False)
         row = {"sigma": sigma, "spec": spec if gain is not None else 0.0, "gain": gain,
                "margin": margin, "away": away if gain is not None else None,
-               "adaptive": adaptive if gain is not None else None, **{k: summary[k] for k in (
+               "adaptive": adaptive if gain is not None else None,
+               "gate": gate if gain is not None else None, **{k: summary[k] for k in (
                    "collision_rate", "task_success", "cf_success", "recovery_steps",
                    "hard_frame_ratio")}}
         print(json.dumps(row), flush=True)
@@ -86,7 +93,8 @@ def main() -> None:
             for away in args.away:
                 for gain in args.gains:
                     for margin in args.margins:
-                        rows.append(run(sigma, gain, margin, away, adaptive))
+                        for gate in args.gates:
+                            rows.append(run(sigma, gain, margin, away, adaptive, gate))
     if args.out is not None:
         atomic_write_json(args.out, {"task": task.name, "run_dir": str(args.run_dir),
                                      "training_seed": args.training_seed,

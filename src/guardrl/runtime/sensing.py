@@ -27,7 +27,16 @@ Panda's is good (K = 0.2), Meta-World's errs near the wall (K = 0.6, and ĝ used
 measured, ``Task.sensing_filters_away``). The critic's features are computed from the estimate. The
 Recovery entry and release tests (Eq. 4.13 and the exit rule) read the lower confidence
 bound d̂ − :data:`NOISE_MARGIN`·σ_f, so a noisy reading neither delays an entry nor releases
-a lock early. The approach speed is recomputed from the filtered ĝ̂.
+a lock early; σ_f is the estimate's own spread, tracked step by step (σ at a fresh start,
+shrinking to σ·√(K / (2 − K))). The approach speed is recomputed from the filtered ĝ̂.
+
+**Innovation gate.** The forward model is the filter's weak point: where the arm does not
+move as commanded, or another face of the obstacle becomes the nearest (ĝ turns), the
+prediction runs away from the truth and a small gain follows the readings too slowly to
+notice (measured on Panda: the estimate stayed at 5 cm while the hand closed from 4 cm to
+contact under Recovery). When a reading's innovation d_meas − d̂_pred exceeds
+:data:`INNOVATION_GATE` standard deviations of the innovation (√(σ_f² + σ²)), the model is
+taken to be wrong and the estimate restarts from the reading (d, ĝ and σ_f = σ).
 
 Everything here runs once per control step, outside the allocation-free decision, and only
 when an option is on (or observations are stamped); it allocates a few small arrays per
@@ -48,7 +57,8 @@ if TYPE_CHECKING:
     from guardrl.runtime.config import GuardConfig
     from guardrl.tasks.base import Geometry, Task
 
-__all__ = ["NOISE_GAIN", "NOISE_MARGIN", "Sensing", "StaleObservationError", "sensing_for"]
+__all__ = ["INNOVATION_GATE", "NOISE_GAIN", "NOISE_MARGIN", "Sensing", "StaleObservationError",
+           "sensing_for"]
 
 NOISE_GAIN = 0.35
 """K of the predictive clearance filter where the task gives none (``Task.sensing_gain``:
@@ -62,6 +72,9 @@ LAG_MEMORY = 32
 α = 0.9 forgets 97% of a command in 32 steps)."""
 NOISE_MARGIN = 2.0
 """z of the lower confidence bound d̂ − z·σ_f that the Recovery entry and exit read."""
+INNOVATION_GATE = 3.0
+"""Innovations beyond this many standard deviations restart the estimate from the reading
+(None in :class:`Sensing`: never)."""
 
 
 class StaleObservationError(InvalidInputError):
@@ -80,7 +93,8 @@ class Sensing:
 
     def __init__(self, task: Task, latency: int = 0, noise: float = 0.0,
                  gain: float | None = None, margin: float = NOISE_MARGIN,
-                 filter_away: bool | None = None, adaptive: bool = False) -> None:
+                 filter_away: bool | None = None, adaptive: bool = False,
+                 gate: float | None = INNOVATION_GATE) -> None:
         if gain is None:
             gain = float(getattr(task, "sensing_gain", NOISE_GAIN))
         if filter_away is None:
@@ -91,6 +105,8 @@ class Sensing:
             raise ValueError(f"Sensing: noise must be finite and >= 0, got {noise!r}")
         if not 0 < gain <= 1:
             raise ValueError(f"Sensing: gain must be in (0, 1], got {gain!r}")
+        if gate is not None and not gate > 0:
+            raise ValueError(f"Sensing: gate must be > 0 or None, got {gate!r}")
         self.task = task
         self.latency = int(latency)
         self.noise = float(noise)
@@ -99,7 +115,12 @@ class Sensing:
         self.filter_away = filter_away
         """Whether ĝ is filtered too (else the measured ĝ is used as it comes)."""
         self.filtered_sigma = self.noise * math.sqrt(self.gain / (2.0 - self.gain))
-        """σ_f: the standard deviation of the filtered clearance under white noise σ."""
+        """σ_f: the steady-state standard deviation of the filtered clearance under white
+        noise σ."""
+        self.gate = gate
+        """Innovation gate in standard deviations (None: off)."""
+        self.restarts = 0
+        """Estimate restarts by the innovation gate since construction."""
         self._memory = LAG_MEMORY if getattr(task, "motion_lag", 0.0) > 0 else 0
         self._actions = np.zeros((max(self.latency, 1) + 1 + self._memory, task.action_dim))
         self.adaptive = adaptive
@@ -107,12 +128,14 @@ class Sensing:
         self._count = 0
         self._estimate: Geometry | None = None
         self._innovation = 0.0
+        self._variance = 0.0
         self.reset()
 
     def reset(self) -> None:
         self._count = 0
         self._estimate = None
         self._innovation = self.noise ** 2 * 2.0 / (2.0 - self.gain)
+        self._variance = self.noise ** 2
 
     def record(self, action: np.ndarray) -> None:
         """Remember the executed action (the forward model replays it)."""
@@ -163,20 +186,35 @@ class Sensing:
 
     @property
     def sigma_f(self) -> float:
-        """σ_f of the lower bound: from the told σ, or (``adaptive``) from the larger of it
-        and the noise level the innovations show."""
-        if not self.adaptive:
-            return self.filtered_sigma
+        """σ_f of the lower bound: the estimate's spread under the told σ (σ at a fresh
+        start, then shrinking to :attr:`filtered_sigma`), times :meth:`_scale`."""
+        return math.sqrt(self._variance) * self._scale()
+
+    def _scale(self) -> float:
+        """1, or (``adaptive``) how far the noise level the innovations show exceeds the
+        told σ (at least 1)."""
+        if not self.adaptive or self.noise == 0.0:
+            return 1.0
         measured = math.sqrt(max(self._innovation, 0.0) * (2.0 - self.gain) / 2.0)
-        return max(self.noise, measured) * math.sqrt(self.gain / (2.0 - self.gain))
+        return max(1.0, measured / self.noise)
 
     def _filter(self, measured: Geometry) -> Geometry:
         previous = self._estimate
-        if previous is None:
+        sigma2 = self.noise * self.noise
+        predicted = None if previous is None else self._predict(previous, min(1, self._count))
+        if predicted is not None:
+            innovation = measured.clearance - predicted.clearance
+            self._innovation += INNOVATION_RATE * (innovation * innovation - self._innovation)
+            spread2 = (self._variance + sigma2) * self._scale() ** 2
+            if self.gate is not None and innovation * innovation > self.gate ** 2 * spread2:
+                predicted = None  # the model lost the truth: restart from the reading
+                self.restarts += 1
+        if predicted is None:
             estimate = measured
+            self._variance = sigma2
         else:
-            predicted = self._predict(previous, min(1, self._count))
             k = self.gain
+            self._variance = (1 - k) * (1 - k) * self._variance + k * k * sigma2
             if self.filter_away:
                 away = (1 - k) * np.asarray(predicted.away) + k * np.asarray(measured.away)
                 norm = float(np.linalg.norm(away))
@@ -184,8 +222,6 @@ class Sensing:
             else:
                 away = np.asarray(measured.away, dtype=np.float64)
             velocity = np.asarray(measured.velocity, dtype=np.float64)
-            innovation = measured.clearance - predicted.clearance
-            self._innovation += INNOVATION_RATE * (innovation * innovation - self._innovation)
             estimate = dataclasses.replace(
                 measured, clearance=(1 - k) * predicted.clearance + k * measured.clearance,
                 away=away, approach_speed=float(-velocity @ away))
