@@ -5,10 +5,7 @@ to the box), so that the arm cannot creep back to δ_enter under accepted correc
 
 Runs the committed guard of ``RUN/online/seed<k>`` on selection-pool episodes only, with
 the hand-over alone and with the projection, and prints the bouncing-episode count
-(more than 3 Recovery entries), Recovery steps, collisions and task success. With
-``--escalate STEP ...`` it also runs an escalating release with the hand-over: a lock that
-starts within ``--window`` steps of the previous release ends at a clearance ``STEP``
-further out than the one before it (δ_exit, δ_exit + STEP, δ_exit + 2·STEP, ...).
+(more than 3 Recovery entries), Recovery steps, collisions and task success.
 
     python scripts/handover_no_approach.py panda-reach-obstacle runs/panda-reach-obstacle 100
 """
@@ -16,7 +13,6 @@ further out than the one before it (δ_exit, δ_exit + STEP, δ_exit + 2·STEP, 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -33,36 +29,6 @@ from guardrl.experiments.artifacts import load_guard, online_dir  # noqa: E402
 from guardrl.nominal.load import run_nominal_factory  # noqa: E402
 from guardrl.runtime.records import Tier  # noqa: E402
 from guardrl.tasks.base import Geometry  # noqa: E402
-
-
-class EscalatingExit(GuardedPolicy):
-    """:class:`GuardedPolicy` whose Recovery release moves out by ``step`` metres for every
-    lock that starts within ``window`` steps of the previous lock's release (an experiment:
-    it swaps the guard's config between steps; B = 1)."""
-
-    step = 0.02
-    window = 30
-
-    def reset(self) -> None:
-        super().reset()
-        self.base = getattr(self, "base", self.guard.config)
-        self.guard.config = self.base
-        self.level, self.since_release, self.was_locked = 0, 10**9, False
-
-    def decide(self, proposal: np.ndarray, geometry: Geometry,
-               stamp: int | None = None) -> np.ndarray:
-        action = super().decide(proposal, geometry, stamp)
-        locked = self.last_tier == Tier.RECOVERY
-        if locked and self.last_lock_steps == 1:  # a lock started
-            self.level = self.level + 1 if self.since_release <= self.window else 0
-            self.guard.config = dataclasses.replace(
-                self.base, recovery_exit=self.base.recovery_exit + self.level * self.step)
-        if self.was_locked and not locked:
-            self.since_release = 0
-        elif not locked:
-            self.since_release += 1
-        self.was_locked = locked
-        return action
 
 
 class NoApproachHandover(GuardedPolicy):
@@ -88,11 +54,6 @@ def main() -> None:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     add_run_arguments(parser)
     parser.add_argument("--handover", type=int, default=20)
-    parser.add_argument("--escalate", type=float, nargs="*", default=[],
-                        help="also run the escalating release (EscalatingExit) with these "
-                             "steps (m), with the hand-over")
-    parser.add_argument("--window", type=int, default=30,
-                        help="a lock this many steps after a release escalates")
     parser.add_argument("--entries", action="store_true",
                         help="also print every Recovery entry (step, clearance, reach "
                              "stage, hand position) of the episodes with more than 3, "
@@ -106,12 +67,8 @@ def main() -> None:
     env.close()
     make_nominal = run_nominal_factory(task, args.run_dir)
     seeds = [args.seed_base + i for i in range(args.episodes)]
-    rows: list[tuple[str, Any]] = [("hand-over", GuardedPolicy),
-                                   ("hand-over, no approach", NoApproachHandover)]
-    for step in args.escalate:
-        rows.append((f"hand-over, escalating release {step:g}", type(
-            "Escalating", (EscalatingExit,), {"step": step, "window": args.window})))
-    for name, cls in rows:
+    for name, cls in (("hand-over", GuardedPolicy), ("hand-over, no approach",
+                                                     NoApproachHandover)):
         def make_policy(env: Any, cls: Any = cls) -> Any:
             guard = load_guard(task.name, online_dir(args.run_dir, args.training_seed),
                                args.run_dir / "critic" / "critic.pt", "guardrail", low, high,

@@ -91,8 +91,10 @@ def main() -> None:
     parser.add_argument("--before", type=int, default=5,
                         help="steps before a hard frame a late entry is looked for in")
     parser.add_argument("--noise-seed", type=int, default=7)
-    parser.add_argument("--gates", nargs="+", default=["3"],
+    parser.add_argument("--gates", nargs="+", default=["off"],
                         help="innovation gates of the noise-aware rows ('off': none)")
+    parser.add_argument("--turns", nargs="+", default=["30"],
+                        help="ĝ̂ restart angles of the noise-aware rows ('off': none)")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
     task, env, low, high, _ = open_run(args)
@@ -101,10 +103,11 @@ def main() -> None:
     out: dict[str, Any] = {"command": " ".join(["python", *sys.argv]),
                            "git_commit": git_commit(), "seeds": [seeds[0], seeds[-1]],
                            "sigma": args.sigma, "spec": args.spec, "rows": {}}
-    variants: list[tuple[str, dict[str, float] | None, str]] = [("guardrail", None, "off")]
-    variants += [(f"guardrail_noise_aware_gate{g}", {"clearance_noise": args.spec}, g)
-                 for g in args.gates]
-    for row, overrides, gate in variants:
+    variants: list[tuple[str, dict[str, float] | None, str, str]] = [
+        ("guardrail", None, "off", "off")]
+    variants += [(f"guardrail_noise_aware_gate{g}_turn{t}", {"clearance_noise": args.spec}, g, t)
+                 for g in args.gates for t in args.turns]
+    for row, overrides, gate, turn in variants:
         guard = load_guard(task.name, online_dir(args.run_dir, args.training_seed),
                            args.run_dir / "critic" / "critic.pt", "guardrail", low, high,
                            deploy={"guard": overrides} if overrides else None)
@@ -113,6 +116,7 @@ def main() -> None:
                           FaultConfig(geometry_noise=args.sigma, seed=args.noise_seed))
         if policy.sensing is not None:
             policy.sensing.gate = None if gate == "off" else float(gate)
+            policy.sensing.turn = None if turn == "off" else float(turn)
         frames: list[dict[str, Any]] = []
         metrics = []
         hit = 0

@@ -13,7 +13,8 @@ collision rate, task success, Recovery steps per episode.
         --away filter raw --out results/ablations/sensing/panda-reach-obstacle.json
 
 ``--gates`` sets the innovation gate (``Sensing(gate=...)``, in standard deviations, or
-``off``); the default is the library's 3.
+``off``) and ``--turns`` the ĝ̂ restart angle (``Sensing(turn=...)``, degrees, or ``off``);
+the defaults are the library's: off and 30.
 """
 
 from __future__ import annotations
@@ -50,8 +51,12 @@ def main() -> None:
                         help="filter ĝ with the clearance, or use it as measured")
     parser.add_argument("--adaptive", nargs="+", choices=("off", "on"), default=["off"],
                         help="grow the margin with the noise level the innovations show")
-    parser.add_argument("--gates", nargs="+", default=["3"],
+    parser.add_argument("--gates", nargs="+", default=["off"],
                         help="innovation gates (standard deviations; 'off': none)")
+    parser.add_argument("--turns", nargs="+", default=["30"],
+                        help="ĝ̂ restart angles in degrees ('off': none)")
+    parser.add_argument("--pessimistic", nargs="+", choices=("off", "on"), default=["off"],
+                        help="compute the features at the lower bound too")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
     task, env, low, high, _ = open_run(args)
@@ -62,7 +67,8 @@ def main() -> None:
     rows: list[dict[str, Any]] = []
 
     def run(sigma: float, gain: float | None, margin: float, away: str = "filter",
-            adaptive: str = "off", gate: str = "off") -> dict[str, Any]:
+            adaptive: str = "off", gate: str = "off", turn: str = "off",
+            pessimistic: str = "off") -> dict[str, Any]:
         spec = sigma if args.spec is None else args.spec
 
         def make_policy(env: Any) -> Any:
@@ -74,14 +80,18 @@ def main() -> None:
                 policy.sensing = Sensing(task, noise=spec, gain=gain, margin=margin,
                                          filter_away=away == "filter",
                                          adaptive=adaptive == "on",
-                                         gate=None if gate == "off" else float(gate))
+                                         gate=None if gate == "off" else float(gate),
+                                         turn=None if turn == "off" else float(turn),
+                                         pessimistic=pessimistic == "on")
             return policy
 
         summary, _ = evaluate_policy(task, make_policy, seeds, progress=False)
         row = {"sigma": sigma, "spec": spec if gain is not None else 0.0, "gain": gain,
                "margin": margin, "away": away if gain is not None else None,
                "adaptive": adaptive if gain is not None else None,
-               "gate": gate if gain is not None else None, **{k: summary[k] for k in (
+               "gate": gate if gain is not None else None,
+               "turn": turn if gain is not None else None,
+               "pessimistic": pessimistic if gain is not None else None, **{k: summary[k] for k in (
                    "collision_rate", "task_success", "cf_success", "recovery_steps",
                    "hard_frame_ratio")}}
         print(json.dumps(row), flush=True)
@@ -94,7 +104,10 @@ def main() -> None:
                 for gain in args.gains:
                     for margin in args.margins:
                         for gate in args.gates:
-                            rows.append(run(sigma, gain, margin, away, adaptive, gate))
+                            for turn in args.turns:
+                                for pess in args.pessimistic:
+                                    rows.append(run(sigma, gain, margin, away, adaptive,
+                                                    gate, turn, pess))
     if args.out is not None:
         atomic_write_json(args.out, {"task": task.name, "run_dir": str(args.run_dir),
                                      "training_seed": args.training_seed,

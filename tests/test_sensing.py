@@ -229,6 +229,51 @@ def test_noise_filter_shrinks_the_clearance_noise_and_reports_a_lower_bound() ->
     assert np.mean(features[100:]) * 0.08 == pytest.approx(0.05, abs=0.001)
 
 
+def test_turned_normal_restarts_the_filtered_normal() -> None:
+    """Another face becomes the nearest (ĝ turns by 90°): with the turn restart ĝ̂ is the
+    measured ĝ at once; without it ĝ̂ still points mostly at the old face, and the approach
+    speed the guard reads is wrong."""
+    task = make_task("panda-reach-obstacle")
+    old_face, new_face = np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0])
+    velocity = np.array([-0.005, 0.0, 0.0])  # moving toward the new face
+    shown = []
+    for turn in (30.0, None):
+        sensing = Sensing(task, noise=0.01, gain=0.2, turn=turn, gate=None)
+        for away in (old_face,) * 20 + (new_face,):
+            g, _ = sensing.observe(Geometry(clearance=0.05, away=away, velocity=velocity,
+                                            approach_speed=float(-velocity @ away),
+                                            goal_distance=0.2))
+            sensing.record(np.zeros(3))
+        shown.append(g)
+    restarted, lagging = shown
+    np.testing.assert_allclose(restarted.away, new_face)
+    assert restarted.approach_speed == pytest.approx(0.005)
+    assert float(np.asarray(lagging.away) @ old_face) > 0.9
+    assert lagging.approach_speed < 0.002
+
+
+def test_innovation_gate_restarts_the_estimate_and_its_spread() -> None:
+    """A reading 10σ below the prediction (the model lost the truth) restarts the estimate
+    from it, with the spread back at σ; a 1σ reading is filtered. Without the gate the
+    estimate moves by K of the jump only."""
+    task = make_task("panda-reach-obstacle")
+    base = Geometry(clearance=0.05, away=np.array([0.0, 1.0, 0.0]), velocity=np.zeros(3),
+                    approach_speed=0.0, goal_distance=0.2)
+    for gate, expected in ((3.0, 0.05 - 0.1), (None, 0.05 - 0.2 * 0.1)):
+        sensing = Sensing(task, noise=0.01, gain=0.2, margin=2.0, gate=gate)
+        for _ in range(30):
+            sensing.observe(base)
+            sensing.record(np.zeros(3))
+        assert sensing.sigma_f == pytest.approx(sensing.filtered_sigma, rel=0.01)
+        g, _ = sensing.observe(dataclasses.replace(base, clearance=0.05 - 0.1))
+        assert g.clearance + 2.0 * sensing.sigma_f == pytest.approx(expected)
+        assert sensing.restarts == (1 if gate else 0)
+        if gate:
+            assert sensing.sigma_f == pytest.approx(0.01)
+    with pytest.raises(ValueError, match="gate"):
+        Sensing(task, noise=0.01, gate=0.0)
+
+
 class LateObservations(gym.Wrapper):  # type: ignore[type-arg]
     """Returns the observation of ``delay`` steps ago, with its step in ``info``."""
 

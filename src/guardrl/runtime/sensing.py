@@ -30,13 +30,17 @@ bound d̂ − :data:`NOISE_MARGIN`·σ_f, so a noisy reading neither delays an e
 a lock early; σ_f is the estimate's own spread, tracked step by step (σ at a fresh start,
 shrinking to σ·√(K / (2 − K))). The approach speed is recomputed from the filtered ĝ̂.
 
-**Innovation gate.** The forward model is the filter's weak point: where the arm does not
-move as commanded, or another face of the obstacle becomes the nearest (ĝ turns), the
-prediction runs away from the truth and a small gain follows the readings too slowly to
-notice (measured on Panda: the estimate stayed at 5 cm while the hand closed from 4 cm to
-contact under Recovery). When a reading's innovation d_meas − d̂_pred exceeds
-:data:`INNOVATION_GATE` standard deviations of the innovation (√(σ_f² + σ²)), the model is
-taken to be wrong and the estimate restarts from the reading (d, ĝ and σ_f = σ).
+**Restarts.** The forward model is the filter's weak point. Where another face of the
+obstacle becomes the nearest, ĝ turns at once, and a small gain turns ĝ̂ too slowly: the
+forward model then moves d̂ along the old face's normal, and the Recovery Actor, which reads
+the filtered features, pushes away from the old face (measured on Panda: the estimate stayed
+at 5 cm while the hand closed from 4 cm to contact under Recovery). Where the measured ĝ is
+:data:`TURN_RESTART` degrees or more from ĝ̂, ĝ̂ therefore restarts from the reading. An
+optional innovation gate (``gate``, off by default) also restarts d̂ when a reading's
+innovation d_meas − d̂_pred exceeds ``gate`` standard deviations of the innovation
+(√(σ_f² + σ²)). ``pessimistic`` (``Task.sensing_pessimistic``) computes the features at
+the lower bound as well, so that the critic and the emergency test read the cautious
+clearance too.
 
 Everything here runs once per control step, outside the allocation-free decision, and only
 when an option is on (or observations are stamped); it allocates a few small arrays per
@@ -57,8 +61,8 @@ if TYPE_CHECKING:
     from guardrl.runtime.config import GuardConfig
     from guardrl.tasks.base import Geometry, Task
 
-__all__ = ["INNOVATION_GATE", "NOISE_GAIN", "NOISE_MARGIN", "Sensing", "StaleObservationError",
-           "sensing_for"]
+__all__ = ["INNOVATION_GATE", "NOISE_GAIN", "NOISE_MARGIN", "TURN_RESTART", "Sensing",
+           "StaleObservationError", "sensing_for"]
 
 NOISE_GAIN = 0.35
 """K of the predictive clearance filter where the task gives none (``Task.sensing_gain``:
@@ -73,8 +77,12 @@ LAG_MEMORY = 32
 NOISE_MARGIN = 2.0
 """z of the lower confidence bound d̂ − z·σ_f that the Recovery entry and exit read."""
 INNOVATION_GATE = 3.0
-"""Innovations beyond this many standard deviations restart the estimate from the reading
-(None in :class:`Sensing`: never)."""
+"""The innovation gate's usual setting, ``Sensing(gate=INNOVATION_GATE)``: innovations
+beyond this many standard deviations restart the estimate from the reading. Off by default:
+on Panda's selection pool it did not lower the collision rate (``docs/robustness.md``)."""
+TURN_RESTART = 30.0
+"""A measured ĝ this many degrees or more from the filtered ĝ̂ restarts ĝ̂ from the
+reading: another face of the obstacle has become the nearest (None: never)."""
 
 
 class StaleObservationError(InvalidInputError):
@@ -94,7 +102,9 @@ class Sensing:
     def __init__(self, task: Task, latency: int = 0, noise: float = 0.0,
                  gain: float | None = None, margin: float = NOISE_MARGIN,
                  filter_away: bool | None = None, adaptive: bool = False,
-                 gate: float | None = INNOVATION_GATE) -> None:
+                 gate: float | None = None,
+                 turn: float | None = TURN_RESTART,
+                 pessimistic: bool | None = None) -> None:
         if gain is None:
             gain = float(getattr(task, "sensing_gain", NOISE_GAIN))
         if filter_away is None:
@@ -119,6 +129,13 @@ class Sensing:
         noise σ."""
         self.gate = gate
         """Innovation gate in standard deviations (None: off)."""
+        self.turn = turn
+        """ĝ̂ restarts from a reading at least this many degrees off (None: never)."""
+        if pessimistic is None:
+            pessimistic = bool(getattr(task, "sensing_pessimistic", False))
+        self.pessimistic = pessimistic
+        """Whether the features φ are computed at the lower bound d̂ − z·σ_f too (else at
+        d̂)."""
         self.restarts = 0
         """Estimate restarts by the innovation gate since construction."""
         self._memory = LAG_MEMORY if getattr(task, "motion_lag", 0.0) > 0 else 0
@@ -180,9 +197,9 @@ class Sensing:
         if self.noise == 0.0:
             return present, self.task.features(present)
         estimate = self._filter(present)
-        features = self.task.features(estimate)
-        bound = estimate.clearance - self.margin * self.sigma_f
-        return dataclasses.replace(estimate, clearance=bound), features
+        shown = dataclasses.replace(estimate,
+                                    clearance=estimate.clearance - self.margin * self.sigma_f)
+        return shown, self.task.features(shown if self.pessimistic else estimate)
 
     @property
     def sigma_f(self) -> float:
@@ -215,12 +232,16 @@ class Sensing:
         else:
             k = self.gain
             self._variance = (1 - k) * (1 - k) * self._variance + k * k * sigma2
-            if self.filter_away:
-                away = (1 - k) * np.asarray(predicted.away) + k * np.asarray(measured.away)
+            seen = np.asarray(measured.away, dtype=np.float64)
+            prior = np.asarray(predicted.away, dtype=np.float64)
+            turned = self.turn is not None and float(seen @ prior) < math.cos(
+                math.radians(self.turn)) * float(np.linalg.norm(seen) * np.linalg.norm(prior))
+            if self.filter_away and not turned:
+                away = (1 - k) * prior + k * seen
                 norm = float(np.linalg.norm(away))
-                away = away / norm if norm > 1e-9 else np.asarray(measured.away, dtype=np.float64)
+                away = away / norm if norm > 1e-9 else seen
             else:
-                away = np.asarray(measured.away, dtype=np.float64)
+                away = seen
             velocity = np.asarray(measured.velocity, dtype=np.float64)
             estimate = dataclasses.replace(
                 measured, clearance=(1 - k) * predicted.clearance + k * measured.clearance,
