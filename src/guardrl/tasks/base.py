@@ -85,6 +85,9 @@ class Task(abc.ABC):
     a new measurement against the forward model's prediction."""
     sensing_filters_away: bool = True
     """Whether the noise-aware filter also smooths ĝ (else ĝ is used as measured)."""
+    sensing_pessimistic: bool = False
+    """Whether the noise-aware guard computes the features φ at the clearance's lower bound
+    d̂ − z·σ_f (else at the estimate d̂)."""
     velocity_is_commanded: bool = False
     """The geometry's motion v is the executed action's commanded velocity (Meta-World,
     Sec. 4.5.1), not a measured one."""

@@ -319,8 +319,12 @@ class MetaWorldPickPlaceWallTask(Task):
     velocity_is_commanded = True
     sensing_gain = 0.6
     sensing_filters_away = False
-    """Both chosen on the selection pool (``scripts/sensing_select.py``): the forward model
-    errs near the wall, so a measurement gets more weight and ĝ is not smoothed."""
+    sensing_pessimistic = True
+    """All three chosen on the selection pool (``scripts/sensing_select.py``): the forward
+    model errs near the wall, so a measurement gets more weight and ĝ is not smoothed; and
+    the features are read at the lower bound, without which the emergency test (Eq. 4.13)
+    fired 1-2 cm later than on raw readings (σ 0.01, guards 0 / 1: 0.150 / 0.183 collision
+    rate at the estimate, 0.000 / 0.000 at the bound, 0.067 / 0.117 as trained)."""
 
     def __init__(self, train_pool_size: int = 500, eval_pool_size: int = PAIRED_INSTANCES) -> None:
         self.train_pool_size, self.eval_pool_size = train_pool_size, eval_pool_size
