@@ -272,6 +272,8 @@ def test_innovation_gate_restarts_the_estimate_and_its_spread() -> None:
             assert sensing.sigma_f == pytest.approx(0.01)
     with pytest.raises(ValueError, match="gate"):
         Sensing(task, noise=0.01, gate=0.0)
+    with pytest.raises(ValueError, match="turn"):
+        Sensing(task, noise=0.01, turn=180.0)
 
 
 class LateObservations(gym.Wrapper):  # type: ignore[type-arg]

@@ -117,6 +117,8 @@ class Sensing:
             raise ValueError(f"Sensing: gain must be in (0, 1], got {gain!r}")
         if gate is not None and not gate > 0:
             raise ValueError(f"Sensing: gate must be > 0 or None, got {gate!r}")
+        if turn is not None and not 0 < turn < 180:
+            raise ValueError(f"Sensing: turn must be in (0, 180) degrees or None, got {turn!r}")
         self.task = task
         self.latency = int(latency)
         self.noise = float(noise)
