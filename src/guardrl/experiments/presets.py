@@ -93,10 +93,10 @@ POINTMAZE_PRESET = TaskPreset(
         # κ 0.7 (the PointMaze table gives none; 0.9 is the arm value): a correction that
         # matters at the online critic's scale (docs/presets.md#pointmaze-hinge_ratio)
         hinge_ratio=0.7,
-        # release a lock once the approach and the emergency are over, not only at exit
-        # or max lock: a deviation, ablated by the _exit_release rows
-        # (docs/presets.md#pointmaze-recovery_release)
-        recovery_release="settled",
+        # the thesis's release (exit clearance or max lock), then 20 steps in which a
+        # proposal that approaches goes to soft correction: the _settled_release rows are
+        # the ablation (docs/presets.md#pointmaze-recovery_release)
+        recovery_release="exit", recovery_handover=20,
     ),
     # residual amplitude 2 (Table B.4 gives none), so Recovery can reverse a full-thrust
     # nominal (docs/presets.md#pointmaze-recovery_scale)
@@ -107,7 +107,7 @@ POINTMAZE_PRESET = TaskPreset(
     calibrate_triggers=True,
     evaluate_methods=("nominal", "guardrail", "soft_only", "recovery_only",
                       "guardrail_uncalibrated", "soft_only_uncalibrated",
-                      "guardrail_exit_release", "recovery_only_exit_release"),
+                      "guardrail_settled_release", "recovery_only_settled_release"),
 )
 """PointMaze Medium and Large (Tables A.1, B.1-B.4)."""
 
