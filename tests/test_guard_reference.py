@@ -112,7 +112,7 @@ def test_handover_matches_reference_and_corrects_after_a_lock(recorded: Any) -> 
     guard, states, _, _ = recorded
     # triggers C1-C3 that never fire: only the hand-over can start a soft correction
     base = dataclasses.replace(guard.config, hard_high=1.0, hard_low=1.0,
-                               uncertainty_threshold=1.0, **TABLE_B3_LOSS)
+                               uncertainty_threshold=1.0, recovery_handover=0, **TABLE_B3_LOSS)
     plain = _compare(*_pair(recorded, base), states, 300, reset_each=False)
     handover = dataclasses.replace(base, recovery_handover=5)
     handed = _compare(*_pair(recorded, handover), states, 300, reset_each=False)

@@ -78,8 +78,14 @@ def test_critic_parity(onnx_dir: Path, name: str, checkpoint: Path) -> None:
             # differ with the CPU: equal to float32 resolution (soft values of the
             # out-of-range inputs reach ~200, where 1 ulp is 1.5e-5; a 256-wide float32 sum
             # in another order differs by a few ulps: 2e-6 relative on an AMD EPYC)
-            np.testing.assert_allclose(g, w.numpy(), rtol=1e-5, atol=TOL, err_msg=label)
-            np.testing.assert_allclose(g, c, rtol=1e-5, atol=TOL, err_msg=label)
+            # the out-of-range rows (the first tenth, 20x the range) cancel large terms
+            # down to small values, so their error is relative to those terms: 1e-4
+            far = n // 10
+            for other in (w.numpy(), c):
+                np.testing.assert_allclose(g[far:], other[far:], rtol=1e-5, atol=TOL,
+                                           err_msg=label)
+                np.testing.assert_allclose(g[:far], other[:far], rtol=1e-4, atol=1e-4,
+                                           err_msg=label)
     # the parity is not vacuous: the sample spans the critic's whole output range
     hard = sess.run(None, dict(zip(("features", "action"), sample_inputs(4096), strict=True)))[0]
     assert hard.min() < 0.05 and hard.max() > 0.95
