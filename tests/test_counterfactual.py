@@ -104,9 +104,11 @@ def test_guard_state_round_trips(maze) -> None:  # type: ignore[no-untyped-def]
     draws = guard.rng.random(5)
     guard.lock.active[:] = True
     guard.lock.steps[:] = 7
+    guard.lock.handover[:] = 5  # the hand-over left after a release is state too
     set_guard_state(guard, before)
     assert np.array_equal(guard.rng.random(5), draws)
     assert not guard.lock.active.any() and guard.lock.steps[0] == 0
+    assert guard.lock.handover[0] == 0
 
 
 def test_branch_a_is_the_evaluated_episode(maze) -> None:  # type: ignore[no-untyped-def]

@@ -30,18 +30,18 @@ Protocol, per training seed (:func:`counterfactual_points`):
 
 Same noise in both branches: the guard's state is restored to the *same* value at the start
 of both branches: its state right after its decision at t (:func:`guard_state`: the
-candidate generator's bit-generator state, the Recovery lock's ``active``/``steps`` and the
-warm-start ``warm``/``offset``). So the only difference between the branches is the action
-executed at t; a Recovery lock that the decision at t started or continued stays in force in
-branch (b) as well, and the guard's decisions from t+1 on are its deployed decisions in
-whatever state each branch reaches, drawing from the same generator state. (Restoring the
-state *before* the decision for branch (b) would re-run nothing, since (b) does not ask the
-guard at t; what would differ is the lock and warm start the decision set, which would then
-make (b) a different guard, not a different action.) The effect measured is therefore that
-of one intervention, holding the rest of the guard fixed, not that of the guard as a whole
-over the horizon. The nominals guardrl loads (behaviour cloning, SAC + HER) are
-deterministic functions of the observation (their ``reset`` is a no-op); a nominal with
-``get_state()`` / ``set_state(state)`` is restored with the guard.
+candidate generator's bit-generator state, the Recovery lock's ``active``/``steps``, the
+hand-over steps left and the warm-start ``warm``/``offset``). So the only difference between
+the branches is the action executed at t; a Recovery lock that the decision at t started or
+continued stays in force in branch (b) as well, and the guard's decisions from t+1 on are
+its deployed decisions in whatever state each branch reaches, drawing from the same
+generator state. (Restoring the state *before* the decision for branch (b) would re-run
+nothing, since (b) does not ask the guard at t; what would differ is the lock and warm start
+the decision set, which would then make (b) a different guard, not a different action.) The
+effect measured is therefore that of one intervention, holding the rest of the guard fixed,
+not that of the guard as a whole over the horizon. The nominals guardrl loads (behaviour
+cloning, SAC + HER) are deterministic functions of the observation (their ``reset`` is a
+no-op); a nominal with ``get_state()`` / ``set_state(state)`` is restored with the guard.
 
 Branch outcomes: a branch hits if any state it reaches is a hard frame (``task.hard`` of the
 resulting state's geometry, exactly as ``run_episode`` counts collisions); its minimum
@@ -187,8 +187,9 @@ class GuardState:
 
     rng: dict[str, Any] | None
     """Bit-generator state of the guard's candidate generator (``guard.rng``)."""
-    lock: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None] | None
-    """Copies of the Recovery lock's ``active``, ``steps``, ``warm``, ``offset``."""
+    lock: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray] | None
+    """Copies of the Recovery lock's ``active``, ``steps``, ``warm``, ``offset`` and
+    ``handover`` (the steps of hand-over left, :attr:`GuardConfig.recovery_handover`)."""
     nominal: Any = None
     """``nominal.get_state()`` of a stateful nominal (None for guardrl's nominals)."""
 
@@ -203,7 +204,7 @@ def guard_state(guard: Any, nominal: Any = None) -> GuardState:
         rng=copy.deepcopy(rng.bit_generator.state) if rng is not None else None,
         lock=None if lock is None else (
             lock.active.copy(), lock.steps.copy(), lock.warm.copy(),
-            None if lock.offset is None else lock.offset.copy()),
+            None if lock.offset is None else lock.offset.copy(), lock.handover.copy()),
         nominal=copy.deepcopy(get()) if callable(get) else None,
     )
 
@@ -213,11 +214,12 @@ def set_guard_state(guard: Any, state: GuardState, nominal: Any = None) -> None:
     if state.rng is not None:
         guard.rng.bit_generator.state = copy.deepcopy(state.rng)
     if state.lock is not None:
-        active, steps, warm, offset = state.lock
+        active, steps, warm, offset, handover = state.lock
         guard.lock.active[:] = active
         guard.lock.steps[:] = steps
         guard.lock.warm[:] = warm
         guard.lock.offset = None if offset is None else offset.copy()
+        guard.lock.handover[:] = handover
     setter = getattr(nominal, "set_state", None)
     if state.nominal is not None and callable(setter):
         setter(copy.deepcopy(state.nominal))
