@@ -11,7 +11,13 @@ that led into hard frames. Seeds default to the selection pool (5,000,000 + i)::
         --seed-base 900000000 --motion-gate
 
 ``--motion-gate`` feeds the gate the motion-derived v_app alone, as before the Panda
-adapter's commanded-approach gate.
+adapter's commanded-approach gate. ``--seeker`` puts the robustness suite's collision seeker
+in place of the nominal, and ``--deploy JSON`` overrides the trained guard's configs
+(``{"guard": {...}}``, as in ``guardrl.experiments.artifacts.load_guard``), e.g. Large's
+seeker under the two Recovery releases::
+
+    python scripts/trace_collisions.py pointmaze-large RUN 5 --seeker --steps 12 \
+        --deploy '{"guard": {"recovery_release": "settled"}}'
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ import json
 import numpy as np
 from _run import add_run_arguments, open_run
 
+from guardrl.evaluation.faults import CollisionSeeker
 from guardrl.experiments.artifacts import load_guard, online_dir
 from guardrl.nominal import propose
 
@@ -31,10 +38,16 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     add_run_arguments(parser)
     parser.add_argument("--steps", type=int, default=6, help="decisions shown per episode")
+    parser.add_argument("--seeker", action="store_true",
+                        help="the collision-seeking nominal of the robustness suite")
+    parser.add_argument("--deploy", default="{}", help="JSON deploy overrides of the guard")
     args = parser.parse_args()
     task, env, low, high, nominal = open_run(args)
+    if args.seeker:
+        nominal = CollisionSeeker(task, env, low, high)
     guard = load_guard(task.name, online_dir(args.run_dir, args.training_seed),
-                       args.run_dir / "critic" / "critic.pt", "guardrail", low, high)
+                       args.run_dir / "critic" / "critic.pt", "guardrail", low, high,
+                       json.loads(args.deploy))
     from guardrl.tasks.panda import PandaReachObstacleTask
 
     sim = task.sim if isinstance(task, PandaReachObstacleTask) else None
@@ -53,7 +66,7 @@ def main() -> None:
             action, d = guard.decide(phi, proposal, geometry.clearance, approach)
             q_ref = guard.reference.evaluate_pairs(  # Recovery's test (Eq. 4.13)
                 np.asarray(phi, np.float32)[None], np.asarray(proposal, np.float32)[None])[0][0]
-            history.append({"step": t, "tier": d.tier.label,
+            history.append({"step": t, "tier": d.tier.label, "lock_steps": int(d.lock_steps),
                             "clearance": round(geometry.clearance, 4),
                             "q_h_nominal": round(float(d.hard_risk_before), 3),
                             "q_h_executed": round(float(d.hard_risk_after), 3),
