@@ -212,6 +212,10 @@ SETTLED_RELEASE = "_settled_release"
 """Row suffix: deploy with the motion-and-risk Recovery release (``recovery_release=
 "settled"``, PointMaze's preset) on a task whose preset releases at the exit clearance."""
 
+NEAREST_OBSTACLE = "_nearest"
+"""Row suffix: deploy reading the nearest obstacle only (``obstacle_lookahead=0``, Sec. 4.2),
+for a task whose guard reads the imminent one (PointMaze)."""
+
 ROW_DEPLOYS: dict[str, dict[str, dict[str, Any]]] = {
     EXIT_RELEASE: {"guard": {"recovery_release": "exit"}},
     HANDOVER: {"guard": {"recovery_handover": HANDOVER_STEPS}},
@@ -219,6 +223,7 @@ ROW_DEPLOYS: dict[str, dict[str, dict[str, Any]]] = {
     ALL_DIMS: {"guard": {"held_action_dims": ()}},
     HALF_TRUST: {"guard": {"trust_radius": 0.25}},
     SETTLED_RELEASE: {"guard": {"recovery_release": "settled"}},
+    NEAREST_OBSTACLE: {"guard": {"obstacle_lookahead": 0.0}},
 }
 """Row-name suffixes that deploy a trained guard with config overrides (one ablation each)."""
 

@@ -131,6 +131,16 @@ class GuardConfig:
     clearance and obstacle normal with the forward model and makes the Recovery entry and
     release read a lower confidence bound (:mod:`guardrl.runtime.sensing`). 0: off."""
 
+    obstacle_lookahead: float | None = None
+    """τ (seconds) of the imminent-obstacle view (``docs/robustness.md#imminent-obstacle``, not
+    in the thesis): where the agent's straight-line path heads for another obstacle than the
+    nearest and d_ahead − τ·v_ahead < d_obs − τ·max(v_app, 0), the gate, the critic's
+    features and the Recovery Actor read that obstacle's direction and approach speed (the
+    clearance stays the nearest one's), so a slide along one wall into the next is seen
+    before the next wall is the nearest (:func:`guardrl.runtime.step.imminent_view`).
+    None: the task adapter's :attr:`~guardrl.tasks.base.Task.obstacle_lookahead`; 0: the
+    nearest obstacle (Sec. 4.2)."""
+
     def __post_init__(self) -> None:
         held = self.held_action_dims
         if isinstance(held, list | np.ndarray):  # from JSON
@@ -198,6 +208,8 @@ class GuardConfig:
             raise ConfigError(f"GuardConfig.held_action_dims repeats an index: {held!r}")
         _cfg_int("observation_latency", self.observation_latency, minimum=0)
         _cfg_float("clearance_noise", self.clearance_noise, low=0.0)
+        if self.obstacle_lookahead is not None:
+            _cfg_float("obstacle_lookahead", self.obstacle_lookahead, low=0.0)
         if not isinstance(self.on_invalid, str) or self.on_invalid not in _ON_INVALID:
             raise ConfigError(
                 f"GuardConfig.on_invalid must be one of {', '.join(map(repr, _ON_INVALID))}, "

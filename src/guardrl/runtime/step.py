@@ -12,6 +12,7 @@ loop all call it, so a guard decides identically wherever it runs.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
@@ -45,6 +46,40 @@ class GuardedStep(NamedTuple):
     """v_app the gate and the emergency test read for this proposal."""
 
 
+def lookahead_of(task: Task, guard: Any) -> float:
+    """τ of the imminent-obstacle view for ``guard`` on ``task``: the guard config's
+    :attr:`~guardrl.runtime.config.GuardConfig.obstacle_lookahead`, or the task's where that
+    is None; 0 for a decider without a guard config (the Recovery RL baseline reads the
+    nearest obstacle, as its paper does)."""
+    config = getattr(guard, "config", None)
+    if config is None or not hasattr(config, "obstacle_lookahead"):
+        return 0.0
+    tau = config.obstacle_lookahead
+    return float(task.obstacle_lookahead if tau is None else tau)
+
+
+def imminent_view(geometry: Geometry, lookahead: float) -> Geometry:
+    """The geometry the guard reads with the imminent-obstacle view of look-ahead τ.
+
+    The thesis's geometry describes the nearest obstacle (Sec. 4.2). Sliding along one wall
+    toward another, the agent does not approach the nearest one (v_app ≈ 0: the gate passes
+    a_nom unchecked and the critic reads a safe state) until the other wall is the
+    nearest, by which time the approach can be too fast to stop. Where the geometry has an
+    obstacle ahead (:attr:`Geometry.ahead`, the first one on the straight-line path) with
+    d_ahead − τ·v_ahead < d_obs − τ·max(v_app, 0), i.e. the agent reaches it first on a
+    τ-second look-ahead, ĝ and v_app are that obstacle's; the clearance stays d_obs (the
+    nearest), so the features read the closer distance and every label and metric stays the
+    nearest obstacle's. τ = 0, or nothing ahead: ``geometry`` itself."""
+    ahead = geometry.ahead
+    if lookahead <= 0.0 or ahead is None or ahead.approach_speed <= geometry.approach_speed:
+        return geometry
+    if ahead.clearance - lookahead * ahead.approach_speed >= \
+            geometry.clearance - lookahead * max(geometry.approach_speed, 0.0):
+        return geometry
+    return dataclasses.replace(geometry, away=ahead.away, approach_speed=ahead.approach_speed,
+                               ahead=None)
+
+
 def guarded_step(task: Task, guard: Decider, geometry: Geometry, proposal: np.ndarray,
                  features: np.ndarray | None = None, sensing: Sensing | None = None,
                  stamp: int | None = None) -> GuardedStep:
@@ -57,6 +92,7 @@ def guarded_step(task: Task, guard: Decider, geometry: Geometry, proposal: np.nd
     fail-safe (or raises :class:`StaleObservationError` with ``"raise"``; clearance and
     approach are then NaN), and the executed action is recorded for the forward model.
     """
+    geometry = imminent_view(geometry, lookahead_of(task, guard))
     if sensing is not None:
         try:
             geometry, features = sensing.observe(geometry, stamp)

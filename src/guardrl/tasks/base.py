@@ -42,6 +42,21 @@ class Geometry:
     """v_app = vᵀ(−ĝ) (Eq. 4.1); positive means moving toward the obstacle."""
     goal_distance: float
     """d_goal: distance to the current goal, task context for the critic."""
+    ahead: Ahead | None = None
+    """The first obstacle on the agent's straight-line path, where the task computes it
+    (PointMaze: :meth:`~guardrl.tasks.pointmaze.WallBoxes.first_hit`) and it is not the
+    nearest one; the guard's imminent-obstacle view reads it
+    (:func:`guardrl.runtime.step.imminent_view`). None: nothing ahead, or not computed."""
+
+
+@dataclass(frozen=True)
+class Ahead:
+    """The obstacle the agent's motion heads for (Geometry.ahead): its clearance, the unit
+    vector away from it and the approach speed vᵀ(−ĝ) toward it."""
+
+    clearance: float
+    away: np.ndarray
+    approach_speed: float
 
 
 def away_in_action_space(away: np.ndarray, action_dim: int) -> np.ndarray:
@@ -88,6 +103,11 @@ class Task(abc.ABC):
     sensing_pessimistic: bool = False
     """Whether the noise-aware guard computes the features φ at the clearance's lower bound
     d̂ − z·σ_f (else at the estimate d̂)."""
+    obstacle_lookahead: float = 0.0
+    """τ (seconds) of the guard's imminent-obstacle view (:func:`guardrl.runtime.step.imminent_view`)
+    where its :attr:`~guardrl.runtime.config.GuardConfig.obstacle_lookahead` is None: the
+    direction and approach speed the guard reads come from the obstacle ahead when
+    d_ahead − τ·v_ahead < d_obs − τ·max(v_app, 0). 0: the nearest obstacle (Sec. 4.2)."""
     velocity_is_commanded: bool = False
     """The geometry's motion v is the executed action's commanded velocity (Meta-World,
     Sec. 4.5.1), not a measured one."""

@@ -20,7 +20,7 @@ import numpy as np
 
 from guardrl.errors import InvalidInputError
 from guardrl.io import check_finite
-from guardrl.tasks.base import Geometry, SafetyThresholds, Task
+from guardrl.tasks.base import Ahead, Geometry, SafetyThresholds, Task
 
 BALL_RADIUS = 0.1
 """Radius of the PointMaze ball (its MuJoCo sphere geom)."""
@@ -125,6 +125,43 @@ class WallBoxes:
             away = np.zeros(2)
             away[axis] = 1.0 if offset[i, axis] >= 0.0 else -1.0
         return float(signed[i]), away
+
+    def first_hit(self, point: np.ndarray, velocity: np.ndarray,
+                  radius: float) -> tuple[float, np.ndarray] | None:
+        """The box that a disc of ``radius`` at ``point`` moving along ``velocity`` in a
+        straight line touches first: its distance from ``point`` and the unit vector away
+        from its nearest point (as :meth:`nearest`, for that box alone); None when the path
+        touches no box, the disc already overlaps one, or the motion is (near) zero.
+
+        A slab test of the ray from ``point`` against every box grown by ``radius``. A wall
+        the disc slides along, parallel, is not on the path, nor is its flush neighbour."""
+        speed2 = float(velocity @ velocity)
+        if speed2 < _MIN_SPEED * _MIN_SPEED:
+            return None
+        lo = self.centers - self.half_sizes - radius
+        hi = self.centers + self.half_sizes + radius
+        enter = np.full(len(lo), -np.inf)
+        leave = np.full(len(lo), np.inf)
+        for axis in range(2):
+            p, v = float(point[axis]), float(velocity[axis])
+            if abs(v) < _MIN_SPEED:  # parallel to these faces: inside the slab or a miss
+                outside = (p < lo[:, axis]) | (p > hi[:, axis])
+                leave[outside] = -np.inf
+                continue
+            t1, t2 = (lo[:, axis] - p) / v, (hi[:, axis] - p) / v
+            enter = np.maximum(enter, np.minimum(t1, t2))
+            leave = np.minimum(leave, np.maximum(t1, t2))
+        hit = (enter <= leave) & (enter > 0.0)
+        if not hit.any():
+            return None
+        i = int(np.argmin(np.where(hit, enter, np.inf)))
+        closest = np.clip(point, self.centers[i] - self.half_sizes[i],
+                          self.centers[i] + self.half_sizes[i])
+        offset = point - closest
+        distance = float(np.hypot(offset[0], offset[1]))
+        if distance <= 0.0:
+            return None
+        return distance, offset / distance
 
 
 class MazePlanner:
@@ -240,6 +277,10 @@ class PointMazeTask(Task):
     """Large-maze reset strategy: near/medium/far start–goal path-length terciles, 3:4:3."""
     control_dt = CONTROL_DT
     """One env step, 0.01 s (timestep 0.01 × frame_skip 1); velocities are in units/s."""
+    obstacle_lookahead = 0.2
+    """τ of the guard's imminent-obstacle view, 0.2 s: a slide along one wall into the next
+    is seen that early (chosen on the selection pool,
+    ``docs/robustness.md#imminent-obstacle``; the ``_nearest`` rows read the nearest wall)."""
 
     def __init__(self, size: Literal["medium", "large"]) -> None:
         if size not in _ENV_IDS:
@@ -312,14 +353,21 @@ class PointMazeTask(Task):
     def geometry(self, env: gym.Env, obs: Any, action: np.ndarray | None = None) -> Geometry:
         state, goal = self._unpack(obs)
         position, velocity = state[:2], state[2:4]
-        distance, away = self.walls(env).nearest(position)
+        walls = self.walls(env)
+        distance, away = walls.nearest(position)
         goal_distance = float(np.linalg.norm(goal - position))
+        ahead = None
+        hit = walls.first_hit(position, velocity, BALL_RADIUS)
+        if hit is not None and abs(hit[0] - distance) > 1e-9:  # another box than the nearest
+            ahead = Ahead(clearance=hit[0] - BALL_RADIUS, away=hit[1],
+                          approach_speed=float(-velocity @ hit[1]))
         return Geometry(
             clearance=distance - BALL_RADIUS,
             away=away,
             velocity=velocity.copy(),
             approach_speed=float(-velocity @ away),
             goal_distance=goal_distance,
+            ahead=ahead,
         )
 
     def predict_motion(self, velocity: np.ndarray, actions: np.ndarray,
