@@ -105,8 +105,9 @@ class Task(abc.ABC):
     d̂ − z·σ_f (else at the estimate d̂)."""
     obstacle_lookahead: float = 0.0
     """τ (seconds) of the guard's imminent-obstacle view
-    (:func:`guardrl.runtime.step.imminent_view`) where its :attr:`~guardrl.runtime.config.GuardConfig.obstacle_lookahead` is None: the
-    direction and approach speed the guard reads come from the obstacle ahead when
+    (:func:`guardrl.runtime.step.imminent_view`) where its
+    :attr:`~guardrl.runtime.config.GuardConfig.obstacle_lookahead` is None: the direction
+    and approach speed the guard reads come from the obstacle ahead when
     d_ahead − τ·v_ahead < d_obs − τ·max(v_app, 0). 0: the nearest obstacle (Sec. 4.2)."""
     velocity_is_commanded: bool = False
     """The geometry's motion v is the executed action's commanded velocity (Meta-World,
