@@ -1,0 +1,147 @@
+"""The imminent-obstacle view: WallBoxes.first_hit, Geometry.ahead on the real PointMaze
+Medium map, imminent_view's rule and the τ a guarded step reads (runtime/step.py).
+
+Medium map row 1 (y = 2.5): free cells at x = -2.5 and -1.5, a wall cell from x = -1.0,
+and the outer wall from y = 3.0 above. A ball at y = 2.7 is 0.2 from the top wall (its
+nearest) and slides along it toward the wall cell ahead.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from guardrl.errors import ConfigError
+from guardrl.runtime.config import GuardConfig
+from guardrl.runtime.step import guarded_step, imminent_view, lookahead_of
+from guardrl.tasks import Geometry, make_task
+from guardrl.tasks.base import Ahead
+from guardrl.tasks.pointmaze import BALL_RADIUS, PointMazeTask, WallBoxes
+
+# two flush boxes forming a floor (y <= 0) and a wall box ahead (x >= 2.5)
+BOXES = WallBoxes(centers=np.array([[0.5, -0.5], [1.5, -0.5], [3.0, 0.5]]),
+                  half_sizes=np.array([[0.5, 0.5], [0.5, 0.5], [0.5, 1.5]]))
+
+
+def test_first_hit_skips_the_flush_neighbour_and_finds_the_wall_ahead() -> None:
+    hit = BOXES.first_hit(np.array([0.8, 0.3]), np.array([1.5, 0.0]), 0.1)
+    assert hit is not None
+    distance, away = hit
+    assert distance == pytest.approx(1.7)  # to x = 2.5, not to the floor's seam at x = 1
+    np.testing.assert_allclose(away, [-1.0, 0.0], atol=1e-12)
+
+
+def test_first_hit_of_a_straight_approach_is_the_box_below() -> None:
+    hit = BOXES.first_hit(np.array([0.8, 0.3]), np.array([0.0, -1.0]), 0.1)
+    assert hit is not None
+    assert hit[0] == pytest.approx(0.3)
+    np.testing.assert_allclose(hit[1], [0.0, 1.0], atol=1e-12)
+
+
+@pytest.mark.parametrize("velocity", [(-1.0, 0.0), (0.0, 1.0), (0.0, 0.0)])
+def test_first_hit_none_when_the_path_is_clear_or_still(velocity: tuple[float, float]) -> None:
+    assert BOXES.first_hit(np.array([0.8, 0.3]), np.array(velocity), 0.1) is None
+
+
+def test_first_hit_none_when_already_touching() -> None:
+    # inside the grown floor box (0.05 above the floor, radius 0.1)
+    assert BOXES.first_hit(np.array([0.8, 0.05]), np.array([0.0, -1.0]), 0.1) is None
+
+
+@pytest.fixture(scope="module")
+def medium() -> Iterator[tuple[PointMazeTask, gym.Env[Any, Any]]]:
+    task = make_task("pointmaze-medium")
+    assert isinstance(task, PointMazeTask)
+    env = task.make_env()
+    task.reset(env, seed=0)
+    yield task, env
+    env.close()
+
+
+def place(env: gym.Env[Any, Any], xy: Any, v: Any) -> dict[str, np.ndarray]:
+    base = env.unwrapped
+    base.point_env.set_state(np.asarray(xy, dtype=np.float64), np.asarray(v, dtype=np.float64))
+    point_obs, _ = base.point_env._get_obs()
+    obs: dict[str, np.ndarray] = base._get_obs(point_obs)
+    return obs
+
+
+def test_real_maze_ahead_is_the_wall_the_slide_runs_into(
+        medium: tuple[PointMazeTask, gym.Env[Any, Any]]) -> None:
+    task, env = medium
+    g = task.geometry(env, place(env, (-1.5, 2.7), (2.0, 0.0)))
+    assert g.clearance == pytest.approx(0.3 - BALL_RADIUS)  # the top wall is nearest
+    np.testing.assert_allclose(g.away, [0.0, -1.0], atol=1e-9)
+    assert g.approach_speed == pytest.approx(0.0, abs=1e-9)
+    assert g.ahead is not None
+    assert g.ahead.clearance == pytest.approx(0.5 - BALL_RADIUS)  # wall cell from x = -1
+    np.testing.assert_allclose(g.ahead.away, [-1.0, 0.0], atol=1e-9)
+    assert g.ahead.approach_speed == pytest.approx(2.0)
+    # heading straight for the nearest wall: nothing else ahead
+    straight = task.geometry(env, place(env, (-1.5, 2.7), (0.0, 1.0)))
+    assert straight.ahead is None
+
+
+def test_imminent_view_switches_only_when_the_wall_ahead_comes_first(
+        medium: tuple[PointMazeTask, gym.Env[Any, Any]]) -> None:
+    task, env = medium
+    near = task.geometry(env, place(env, (-1.5, 2.7), (2.0, 0.0)))
+    # 0.4 - 0.2 * 2.0 = 0.0 < 0.2 - 0: the wall ahead is read, the clearance stays 0.2
+    seen = imminent_view(near, 0.2)
+    np.testing.assert_allclose(seen.away, [-1.0, 0.0], atol=1e-9)
+    assert seen.approach_speed == pytest.approx(2.0)
+    assert seen.clearance == near.clearance
+    assert task.features(seen)[4] == pytest.approx(2.0)  # φ's v_app
+    assert imminent_view(near, 0.0) is near  # τ = 0: the thesis's nearest obstacle
+    # further back: 0.9 - 0.2 * 2.0 = 0.5 >= 0.2, the nearest wall stays
+    far = task.geometry(env, place(env, (-2.0, 2.7), (2.0, 0.0)))
+    assert far.ahead is not None
+    assert imminent_view(far, 0.2) is far
+
+
+def test_imminent_view_keeps_a_faster_approach_to_the_nearest() -> None:
+    g = Geometry(clearance=0.2, away=np.array([0.0, 1.0]), velocity=np.array([0.5, -2.0]),
+                 approach_speed=2.0, goal_distance=1.0,
+                 ahead=Ahead(clearance=0.3, away=np.array([-1.0, 0.0]), approach_speed=0.5))
+    assert imminent_view(g, 0.5) is g
+
+
+class _Spy:
+    """A decider that records what it is shown."""
+
+    def __init__(self, config: Any) -> None:
+        self.config = config
+        self.seen: list[tuple[np.ndarray, float]] = []
+
+    def decide(self, features: Any, nominal_action: Any, clearance: float,
+               approach_speed: float) -> tuple[np.ndarray, Any]:
+        self.seen.append((np.asarray(features), approach_speed))
+        return np.asarray(nominal_action, dtype=np.float32), None
+
+
+def test_guarded_step_reads_the_configured_lookahead(
+        medium: tuple[PointMazeTask, gym.Env[Any, Any]]) -> None:
+    task, env = medium
+    g = task.geometry(env, place(env, (-1.5, 2.7), (2.0, 0.0)))
+    proposal = np.zeros(2, dtype=np.float32)
+    task_default = _Spy(GuardConfig())  # None: the task's τ (PointMaze 0.2 s)
+    nearest = _Spy(GuardConfig(obstacle_lookahead=0.0))
+    no_config = _Spy(None)  # e.g. the Recovery RL switch: the nearest obstacle
+    for spy in (task_default, nearest, no_config):
+        guarded_step(task, spy, g, proposal)
+    assert task.obstacle_lookahead > 0
+    assert lookahead_of(task, task_default) == task.obstacle_lookahead
+    assert task_default.seen[0][1] == pytest.approx(2.0)
+    assert nearest.seen[0][1] == pytest.approx(0.0, abs=1e-9)
+    assert no_config.seen[0][1] == pytest.approx(0.0, abs=1e-9)
+    np.testing.assert_allclose(task_default.seen[0][0][:2], [-1.0, 0.0], atol=1e-6)
+
+
+@pytest.mark.parametrize("bad", [-0.1, float("nan"), "0.2", True])
+def test_obstacle_lookahead_must_be_a_non_negative_number(bad: object) -> None:
+    with pytest.raises(ConfigError, match="obstacle_lookahead"):
+        GuardConfig(obstacle_lookahead=bad)  # type: ignore[arg-type]
