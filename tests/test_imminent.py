@@ -21,6 +21,7 @@ from guardrl.runtime.step import guarded_step, imminent_view, lookahead_of
 from guardrl.tasks import Geometry, make_task
 from guardrl.tasks.base import Ahead
 from guardrl.tasks.pointmaze import BALL_RADIUS, PointMazeTask, WallBoxes
+from tests.test_pointmaze import place
 
 # two flush boxes forming a floor (y <= 0) and a wall box ahead (x >= 2.5)
 BOXES = WallBoxes(centers=np.array([[0.5, -0.5], [1.5, -0.5], [3.0, 0.5]]),
@@ -60,14 +61,6 @@ def medium() -> Iterator[tuple[PointMazeTask, gym.Env[Any, Any]]]:
     task.reset(env, seed=0)
     yield task, env
     env.close()
-
-
-def place(env: gym.Env[Any, Any], xy: Any, v: Any) -> dict[str, np.ndarray]:
-    base = env.unwrapped
-    base.point_env.set_state(np.asarray(xy, dtype=np.float64), np.asarray(v, dtype=np.float64))
-    point_obs, _ = base.point_env._get_obs()
-    obs: dict[str, np.ndarray] = base._get_obs(point_obs)
-    return obs
 
 
 def test_real_maze_ahead_is_the_wall_the_slide_runs_into(
