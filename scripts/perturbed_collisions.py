@@ -19,6 +19,8 @@ pool::
         runs/sweeps/medium-30k/pointmaze-medium/default-30000 100 --training-seed 0 \\
         --methods guardrail guardrail_exit_release_handover
 
+``--deploy JSON`` overrides every row's guard config (e.g. the candidate generator's
+``seed``, to see how much a row's rate moves with the random stream alone).
 ``--clean`` runs the same rows without pushes (task time, Recovery steps). ``--release-clearance
 X``, an experiment outside the guard, lets the settled release (``recovery_release =
 "settled"``) end a lock only at a clearance of at least X (it patches
@@ -128,6 +130,9 @@ def main() -> None:
     parser.add_argument("--after", type=int, default=10,
                         help="a release this many steps or fewer before counts")
     parser.add_argument("--clean", action="store_true", help="no pushes")
+    parser.add_argument("--deploy", default="{}",
+                        help="JSON deploy overrides of every row's guard, e.g. its candidate "
+                             "seed '{\"guard\": {\"seed\": 1}}'")
     parser.add_argument("--release-clearance", type=float, default=None,
                         help="the settled release needs at least this clearance")
     args = parser.parse_args()
@@ -139,9 +144,11 @@ def main() -> None:
     seeds = [args.seed_base + i for i in range(args.episodes)]
     out: dict[str, Any] = {"command": " ".join(["python", *sys.argv]),
                            "seeds": [seeds[0], seeds[-1]], "clean": args.clean,
-                           "release_clearance": args.release_clearance, "rows": {}}
+                           "release_clearance": args.release_clearance,
+                           "deploy": json.loads(args.deploy), "rows": {}}
     for method in args.methods:
-        inner = method_policy(task, env, method, args.run_dir, args.training_seed, make_nominal)
+        inner = method_policy(task, env, method, args.run_dir, args.training_seed, make_nominal,
+                              json.loads(args.deploy))
         policy = PerturbedPolicy(task, env, inner, cfg, seed=0)
         recorder = Recorder(policy, low, high)
         frames: list[dict[str, Any]] = []

@@ -71,9 +71,11 @@ __all__ = [
 COMPROMISED = ("seeker", "random", "intermittent")
 """Compromised-nominal kinds :func:`run_robustness` knows."""
 
-METHODS = ("nominal", "guardrail", "guardrail_delay_aware", "guardrail_noise_aware")
-"""Rows of the robustness suite: the unguarded nominal, the guard as trained, and the guard
-with one sensing option of :mod:`guardrl.runtime.sensing` on (see
+METHODS = ("nominal", "guardrail", "guardrail_delay_aware", "guardrail_noise_aware",
+           "guardrail_nearest")
+"""Rows of the robustness suite: the unguarded nominal, the guard as trained, the guard
+with one sensing option of :mod:`guardrl.runtime.sensing` on, and (PointMaze, whose guard
+reads the imminent obstacle) the guard reading the nearest obstacle only (see
 :meth:`RobustnessLevels.options`)."""
 
 ARM_GEOMETRY_NOISE = (0.005, 0.01, 0.02)
@@ -329,6 +331,9 @@ class RobustnessLevels:
         """The levels of ``task_name``: :data:`ARM_GEOMETRY_NOISE` on the arms."""
         if not task_name.startswith("pointmaze"):
             overrides.setdefault("geometry_noise", ARM_GEOMETRY_NOISE)
+            # the arms' guards read the nearest obstacle already (Task.obstacle_lookahead 0)
+            overrides.setdefault("methods", tuple(m for m in METHODS
+                                                  if m != "guardrail_nearest"))
         return cls(**overrides)
 
     @property
@@ -347,7 +352,9 @@ class RobustnessLevels:
 
         ``guardrail_delay_aware`` is told the true latency (``unknown_delay``: 0), sees
         stamped observations and fails closed with ``on_invalid="stop"``;
-        ``guardrail_noise_aware`` is told :attr:`spec` everywhere."""
+        ``guardrail_noise_aware`` is told :attr:`spec` everywhere; ``guardrail_nearest``
+        (``obstacle_lookahead=0``) runs clean and under the compromised nominals, where the
+        imminent-obstacle view matters."""
         if method in ("nominal", "guardrail"):
             return {}, False
         if method == "guardrail_delay_aware" and fault in ("observation_delay", "unknown_delay"):
@@ -355,6 +362,8 @@ class RobustnessLevels:
             return {"observation_latency": latency, "on_invalid": "stop"}, True
         if method == "guardrail_noise_aware" and fault in ("clean", "geometry_noise"):
             return {"clearance_noise": self.spec}, False
+        if method == "guardrail_nearest" and fault in ("clean", "compromised"):
+            return {"obstacle_lookahead": 0.0}, False
         return None
 
     def __post_init__(self) -> None:
@@ -411,7 +420,8 @@ class RobustnessLevels:
 _FAULT_PANELS = (("geometry_noise", "geometry noise σ"), ("observation_delay", "delay k (steps)"),
                  ("action_noise", "action noise σ"))
 _STYLE = {"nominal": ("tab:gray", "o"), "guardrail": ("tab:blue", "s"),
-          "guardrail_delay_aware": ("tab:green", "^"), "guardrail_noise_aware": ("tab:orange", "D")}
+          "guardrail_delay_aware": ("tab:green", "^"), "guardrail_noise_aware": ("tab:orange", "D"),
+          "guardrail_nearest": ("tab:purple", "v")}
 
 
 def _fmt(value: Any) -> str:

@@ -107,7 +107,8 @@ POINTMAZE_PRESET = TaskPreset(
     calibrate_triggers=True,
     evaluate_methods=("nominal", "guardrail", "soft_only", "recovery_only",
                       "guardrail_uncalibrated", "soft_only_uncalibrated",
-                      "guardrail_settled_release", "recovery_only_settled_release"),
+                      "guardrail_settled_release", "recovery_only_settled_release",
+                      "guardrail_nearest"),
 )
 """PointMaze Medium and Large (Tables A.1, B.1-B.4)."""
 
