@@ -19,8 +19,11 @@ pool::
         runs/sweeps/medium-30k/pointmaze-medium/default-30000 100 --training-seed 0 \\
         --methods guardrail guardrail_exit_release_handover
 
-``--deploy JSON`` overrides every row's guard config (e.g. the candidate generator's
-``seed``, to see how much a row's rate moves with the random stream alone).
+Each hard frame also gets ``since_switch``: the steps since the guard's imminent-obstacle
+view (``GuardConfig.obstacle_lookahead``) last read another wall than the nearest in that
+episode (None: never before it). ``--deploy JSON`` overrides every row's guard config
+(e.g. the candidate generator's ``seed``, to see how much a row's rate moves with the
+random stream alone).
 ``--clean`` runs the same rows without pushes (task time, Recovery steps). ``--release-clearance
 X``, an experiment outside the guard, lets the settled release (``recovery_release =
 "settled"``) end a lock only at a clearance of at least X (it patches
@@ -43,6 +46,7 @@ from guardrl.evaluation.rollout import run_episode
 from guardrl.experiments.artifacts import method_policy
 from guardrl.nominal.load import run_nominal_factory
 from guardrl.runtime.records import Tier
+from guardrl.runtime.step import imminent_view, lookahead_of
 from guardrl.tasks.base import away_in_action_space
 
 RECOVERY = int(Tier.RECOVERY)
@@ -83,11 +87,17 @@ def classify(trace: list[dict[str, Any]], schedule: list[int], cfg: Perturbation
 
 class Recorder:
     """Passes a policy through and keeps, per step, the executed action's share of the
-    strongest braking the box allows and the state's v_app (read by :func:`classify`)."""
+    strongest braking the box allows, the state's v_app (read by :func:`classify`) and
+    whether the guard's imminent-obstacle view read another wall than the nearest
+    (``lookahead`` τ, :func:`guardrl.runtime.step.imminent_view`)."""
 
-    def __init__(self, policy: PerturbedPolicy, low: np.ndarray, high: np.ndarray) -> None:
+    def __init__(self, policy: PerturbedPolicy, low: np.ndarray, high: np.ndarray,
+                 lookahead: float = 0.0) -> None:
         self.policy, self.low, self.high = policy, low, high
+        self.lookahead = lookahead
         self.steps: list[tuple[float, float]] = []
+        self.switched: list[int] = []
+        """Steps of the current episode at which the view read the wall ahead."""
 
     @property
     def last_tier(self) -> int:
@@ -99,9 +109,12 @@ class Recorder:
 
     def reset(self) -> None:
         self.steps = []
+        self.switched = []
         self.policy.reset()
 
     def act(self, obs: Any, geometry: Any) -> np.ndarray:
+        if imminent_view(geometry, self.lookahead) is not geometry:
+            self.switched.append(len(self.steps))
         action = self.policy.act(obs, geometry)
         away = away_in_action_space(geometry.away, action.shape[0])
         best = float(np.where(away > 0, self.high, self.low) @ away)  # the box's max a·ĝ
@@ -150,7 +163,7 @@ def main() -> None:
         inner = method_policy(task, env, method, args.run_dir, args.training_seed, make_nominal,
                               json.loads(args.deploy))
         policy = PerturbedPolicy(task, env, inner, cfg, seed=0)
-        recorder = Recorder(policy, low, high)
+        recorder = Recorder(policy, low, high, lookahead_of(task, getattr(inner, "guard", None)))
         frames: list[dict[str, Any]] = []
         episodes_hit = 0
         metrics = []
@@ -160,6 +173,9 @@ def main() -> None:
             for step, (share, v_app) in zip(trace, recorder.steps, strict=False):
                 step["braking"], step["approach_speed"] = share, v_app
             rows = classify(trace, policy.schedule, cfg, args.after)
+            for r in rows:  # steps since the imminent-obstacle view last read another wall
+                before = [t for t in recorder.switched if t <= r["step"]]
+                r["since_switch"] = r["step"] - before[-1] if before else None
             episodes_hit += bool(rows)
             frames.extend({"seed": seed, **r} for r in rows)
         free = [f for f in frames if f["phase"] != "forced"]

@@ -70,7 +70,7 @@ def imminent_view(geometry: Geometry, lookahead: float) -> Geometry:
     τ-second look-ahead, ĝ and v_app are that obstacle's; the clearance stays d_obs (the
     nearest), so the features read the closer distance and every label and metric stays the
     nearest obstacle's. τ = 0, or nothing ahead: ``geometry`` itself."""
-    ahead = geometry.ahead
+    ahead = getattr(geometry, "ahead", None)  # a duck-typed geometry may have none
     if lookahead <= 0.0 or ahead is None or ahead.approach_speed <= geometry.approach_speed:
         return geometry
     if ahead.clearance - lookahead * ahead.approach_speed >= \
