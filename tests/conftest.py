@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import warnings
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
+import gymnasium as gym
 import pytest
 
 warnings.filterwarnings("ignore", message=".*AdroitHand.*")
@@ -55,3 +58,27 @@ def tiny_online_stage(run_dir: Path, total_steps: int, seed: int = 0) -> object:
                                   seed=seed),
                    guard=replace(st.guard, candidates=16),
                    recovery=replace(st.recovery, hidden_dim=16))
+
+
+def _maze(size: str) -> Iterator[tuple[Any, gym.Env[Any, Any]]]:
+    from guardrl.tasks import make_task
+    from guardrl.tasks.pointmaze import PointMazeTask
+
+    task = make_task(f"pointmaze-{size}")
+    assert isinstance(task, PointMazeTask)
+    env = task.make_env()
+    task.reset(env, seed=0)
+    yield task, env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def medium() -> Iterator[tuple[Any, gym.Env[Any, Any]]]:
+    """(PointMaze Medium task, its env after one reset), per test module."""
+    yield from _maze("medium")
+
+
+@pytest.fixture(scope="module")
+def large() -> Iterator[tuple[Any, gym.Env[Any, Any]]]:
+    """(PointMaze Large task, its env after one reset), per test module."""
+    yield from _maze("large")

@@ -8,7 +8,6 @@ nearest) and slides along it toward the wall cell ahead.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from typing import Any
 
 import gymnasium as gym
@@ -18,7 +17,7 @@ import pytest
 from guardrl.errors import ConfigError
 from guardrl.runtime.config import GuardConfig
 from guardrl.runtime.step import guarded_step, imminent_view, lookahead_of
-from guardrl.tasks import Geometry, make_task
+from guardrl.tasks import Geometry
 from guardrl.tasks.base import Ahead
 from guardrl.tasks.pointmaze import BALL_RADIUS, PointMazeTask, WallBoxes
 from tests.test_pointmaze import place
@@ -51,16 +50,6 @@ def test_first_hit_none_when_the_path_is_clear_or_still(velocity: tuple[float, f
 def test_first_hit_none_when_already_touching() -> None:
     # inside the grown floor box (0.05 above the floor, radius 0.1)
     assert BOXES.first_hit(np.array([0.8, 0.05]), np.array([0.0, -1.0]), 0.1) is None
-
-
-@pytest.fixture(scope="module")
-def medium() -> Iterator[tuple[PointMazeTask, gym.Env[Any, Any]]]:
-    task = make_task("pointmaze-medium")
-    assert isinstance(task, PointMazeTask)
-    env = task.make_env()
-    task.reset(env, seed=0)
-    yield task, env
-    env.close()
 
 
 def test_real_maze_ahead_is_the_wall_the_slide_runs_into(

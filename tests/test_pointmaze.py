@@ -14,7 +14,6 @@ The hand-computed cases use the Medium map (row 0 at the top, x = c − 3.5, y =
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from typing import Any
 
 import gymnasium as gym
@@ -36,26 +35,6 @@ MEDIUM_MAP = [
     [1, 0, 0, 0, 1, 0, 0, 1],
     [1, 1, 1, 1, 1, 1, 1, 1],
 ]
-
-
-@pytest.fixture(scope="module")
-def medium() -> Iterator[tuple[PointMazeTask, gym.Env[Any, Any]]]:
-    task = make_task("pointmaze-medium")
-    assert isinstance(task, PointMazeTask)
-    env = task.make_env()
-    task.reset(env, seed=0)
-    yield task, env
-    env.close()
-
-
-@pytest.fixture(scope="module")
-def large() -> Iterator[tuple[PointMazeTask, gym.Env[Any, Any]]]:
-    task = make_task("pointmaze-large")
-    assert isinstance(task, PointMazeTask)
-    env = task.make_env()
-    task.reset(env, seed=0)
-    yield task, env
-    env.close()
 
 
 def place(env: gym.Env[Any, Any], xy: Any, v: Any = (0.0, 0.0)) -> dict[str, np.ndarray]:
