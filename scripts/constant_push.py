@@ -4,7 +4,8 @@ Replays the ``GuardedEnv`` docstring example (the committed demo bundle on Point
 Medium, ``reset(seed=4)``, the nominal action (1, 0) every step) and prints one JSON line
 per step, then a summary: the smallest clearance, the step of the first Recovery entry and
 the clearance and approach speed there. ``--lookahead`` sets the task's
-``obstacle_lookahead`` (default: the task's own), e.g. 0 for the nearest-obstacle view::
+``obstacle_lookahead`` (default: the task's own), e.g. 0 for the nearest-obstacle view, and
+``--deploy`` overrides fields of the bundle's ``GuardConfig``::
 
     python scripts/constant_push.py --steps 70
     python scripts/constant_push.py --steps 70 --lookahead 0
@@ -13,6 +14,7 @@ the clearance and approach speed there. ``--lookahead`` sets the task's
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 
 import numpy as np
@@ -29,11 +31,15 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=4)
     parser.add_argument("--lookahead", type=float, default=None,
                         help="Task.obstacle_lookahead in seconds (default: the task's)")
+    parser.add_argument("--deploy", default="{}",
+                        help="JSON GuardConfig overrides, e.g. '{\"recovery_braking\": 12}'")
     args = parser.parse_args()
     task = make_task("pointmaze-medium")
     if args.lookahead is not None:
         task.obstacle_lookahead = args.lookahead  # type: ignore[misc]
-    env = GuardedEnv(task.make_env(), guardrl.load(DEMO_BUNDLE), task)
+    guard = guardrl.load(DEMO_BUNDLE)
+    guard.config = dataclasses.replace(guard.config, **json.loads(args.deploy))
+    env = GuardedEnv(task.make_env(), guard, task)
     obs, _ = env.reset(seed=args.seed)
     push = np.array([1.0, 0.0], dtype=np.float32)
     rows = []
@@ -47,7 +53,7 @@ def main() -> None:
         if terminated or truncated:
             break
     entry = next((r for r in rows if r["tier"] == "recovery"), None)
-    print(json.dumps({"lookahead": task.obstacle_lookahead,  # noqa: T201
+    print(json.dumps({"lookahead": task.obstacle_lookahead, "deploy": json.loads(args.deploy),  # noqa: T201
                       "min_clearance": min(r["clearance"] for r in rows),
                       "max_speed": max(r["speed"] for r in rows),
                       "first_recovery": entry,

@@ -42,6 +42,12 @@ class GuardConfig:
     """θ_rec of the emergency test (Eq. 4.13) on the reference critic's Q̂_H; in [0, 1]."""
     recovery_enter: float = 0.25
     """δ_enter (Eq. 4.13): emergency Recovery needs clearance ``d_obs < δ_enter``."""
+    recovery_braking: float = 0.0
+    """a_brake (a deviation, ``docs/robustness.md#speed-aware-entry``): > 0 widens δ_enter
+    of the emergency test (Eq. 4.13) by the stopping distance v_app² / (2·a_brake) of the
+    approach the gate reads (:meth:`entry_clearance`), in the units of v_app per second;
+    a fast approach then enters Recovery while it can still be stopped. 0 (the thesis):
+    δ_enter alone."""
     recovery_exit: float = 0.35
     """Clearance at which a Recovery lock is released; >= recovery_enter (hysteresis)."""
     recovery_max_lock: int = 20
@@ -160,6 +166,7 @@ class GuardConfig:
         _cfg_float("soft_threshold", self.soft_threshold, low=0.0)
         _cfg_float("recovery_enter", self.recovery_enter)
         _cfg_float("recovery_exit", self.recovery_exit)
+        _cfg_float("recovery_braking", self.recovery_braking, low=0.0)
         if self.recovery_exit < self.recovery_enter:
             raise ConfigError(
                 f"GuardConfig.recovery_exit must be >= recovery_enter ({self.recovery_enter}), "
@@ -215,6 +222,14 @@ class GuardConfig:
                 f"GuardConfig.on_invalid must be one of {', '.join(map(repr, _ON_INVALID))}, "
                 f"got {self.on_invalid!r}"
             )
+
+    def entry_clearance(self, approach: float) -> float:
+        """The clearance below which the emergency test (Eq. 4.13) may fire for a state
+        approaching at ``approach``: δ_enter, plus v_app² / (2·a_brake) for an approach
+        when :attr:`recovery_braking` > 0."""
+        if self.recovery_braking > 0.0 and approach > 0.0:
+            return self.recovery_enter + approach * approach / (2.0 * self.recovery_braking)
+        return self.recovery_enter
 
     def variant(self, name: str) -> GuardConfig:
         """Copy switched to one of :data:`VARIANTS` (``guardrail``, ``soft_only``,

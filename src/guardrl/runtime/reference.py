@@ -129,7 +129,8 @@ class ReferenceGuard:
                             dis >= cfg.uncertainty_threshold)  # C3, Eq. 4.17
         record.triggers = triggers
         # 3. Emergency Recovery (Eq. 4.13) on the reference critic.
-        if cfg.recovery and self.recovery is not None and clearance < cfg.recovery_enter:
+        if cfg.recovery and self.recovery is not None and \
+                clearance < cfg.entry_clearance(approach):
             ref = hard if self.reference is self.critic else float(
                 _values(self.reference, phi, a_nom[None])[0][0])
             if ref >= cfg.recovery_threshold:
