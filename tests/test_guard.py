@@ -171,6 +171,7 @@ def test_config_defaults_follow_table_b3() -> None:
         ("recovery_threshold", -0.1),
         ("recovery_exit", 0.2),  # below recovery_enter
         ("recovery_max_lock", 0),
+        ("recovery_braking", -1.0),
         ("candidates", 0),
         ("refine", 65),  # more than candidates
         ("projection_steps", -1),
@@ -475,6 +476,22 @@ def test_emergency_recovery() -> None:
     # the actor's own box clamps the residual
     action, d = make_guard(make_critic(risk=0.9)).decide(PHI, np.array([0.9, -0.95]), 0.1, 1.0)
     np.testing.assert_allclose(action, [1.0, -1.0], atol=1e-6)
+
+
+def test_speed_aware_entry_widens_delta_enter_by_the_stopping_distance() -> None:
+    nom = np.array([0.1, 0.1])
+    cfg = GuardConfig(recovery_enter=0.25, recovery_exit=0.35, recovery_braking=2.0)
+    assert cfg.entry_clearance(1.2) == pytest.approx(0.25 + 1.44 / 4.0)
+    assert cfg.entry_clearance(-1.0) == 0.25 and GuardConfig().entry_clearance(5.0) == 0.25
+    # 0.5 from the wall at v_app 1.2: outside δ_enter, inside δ_enter + v²/(2·a) = 0.61
+    fast = make_guard(make_critic(risk=0.6), recovery_braking=2.0)
+    _, d = fast.decide(PHI, nom, 0.5, 1.2)
+    assert d.tier is Tier.RECOVERY
+    _, d = make_guard(make_critic(risk=0.6)).decide(PHI, nom, 0.5, 1.2)
+    assert d.tier is Tier.SOFT_REJECTED  # the thesis's δ_enter alone
+    fast.reset()
+    _, d = fast.decide(PHI, nom, 0.5, 0.5)  # slow: 0.25 + 0.0625 < 0.5
+    assert d.tier is Tier.SOFT_REJECTED
 
 
 def test_reference_critic_decides_emergency() -> None:

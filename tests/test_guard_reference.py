@@ -108,6 +108,20 @@ def test_settled_release_matches_reference_and_shortens_locks(recorded: Any) -> 
     assert 0 < settled_tiers["recovery"] < exit_tiers["recovery"], (exit_tiers, settled_tiers)
 
 
+def test_speed_aware_entry_matches_reference_and_enters_more(recorded: Any) -> None:
+    guard, states, _, _ = recorded
+    # θ_rec 0.2: the reference critic passes the emergency test beyond δ_enter too, so
+    # the entry band is what decides
+    base = dataclasses.replace(guard.config, recovery_braking=0.0, recovery_threshold=0.2,
+                               **TABLE_B3_LOSS)
+    plain = _compare(*_pair(recorded, base), states, 400, reset_each=False)
+    braking = dataclasses.replace(base, recovery_braking=2.0)
+    wide = _compare(*_pair(recorded, braking), states, 400, reset_each=False)
+    # a wider δ_enter for fast approaches: more Recovery on the same states, the same
+    # decisions on both paths
+    assert plain.get("recovery", 0) < wide.get("recovery", 0), (plain, wide)
+
+
 def test_handover_matches_reference_and_corrects_after_a_lock(recorded: Any) -> None:
     guard, states, _, _ = recorded
     # triggers C1-C3 that never fire: only the hand-over can start a soft correction
