@@ -2,8 +2,10 @@
 
 Evaluates the guard of ``RUN/online/seed0`` with each override on selection-pool episodes
 (seeds 5,000,000 + i: never an evaluation seed, see ``guardrl.seeds.EVAL_SEED_BASE``)
-in front of the trained nominal (``clean``) and/or the collision-seeking nominal of the
-robustness suite (``seeker``), and prints one JSON line per override. Used to choose preset
+in front of the trained nominal (``clean``), the collision-seeking nominal of the
+robustness suite (``seeker``) and/or a constant full thrust in a direction drawn per
+episode (``thrust``, :class:`~guardrl.evaluation.faults.ConstantThrust`), and prints one
+JSON line per override. Used to choose preset
 values without looking at evaluation episodes, e.g. (the PointMaze Recovery values)::
 
     python scripts/deploy_sweep.py pointmaze-medium runs/pointmaze-medium-rscale2 20 \
@@ -24,7 +26,7 @@ import json
 
 from _run import add_run_arguments, open_run
 
-from guardrl.evaluation.faults import CollisionSeeker
+from guardrl.evaluation.faults import CollisionSeeker, ConstantThrust
 from guardrl.evaluation.rollout import GuardedPolicy, run_episode, summarize
 from guardrl.experiments.artifacts import load_guard, online_dir
 
@@ -35,7 +37,7 @@ METRICS = ("task_success", "collision_rate", "hard_frame_ratio", "mean_steps", "
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     add_run_arguments(parser)
-    parser.add_argument("nominals", help="comma-separated: clean, seeker")
+    parser.add_argument("nominals", help="comma-separated: clean, seeker, thrust")
     parser.add_argument("overrides", nargs="+", help="JSON deploy overrides")
     parser.add_argument("--unguarded", action="store_true", help="run the proposer alone")
     args = parser.parse_args()
@@ -47,9 +49,10 @@ def main() -> None:
                            json.loads(spec))
         out = {}
         for name in args.nominals.split(","):
-            if name not in ("clean", "seeker"):
-                parser.error(f"nominals are clean and seeker, got {name!r}")
-            proposer = nominal if name == "clean" else CollisionSeeker(task, env, low, high)
+            if name not in ("clean", "seeker", "thrust"):
+                parser.error(f"nominals are clean, seeker and thrust, got {name!r}")
+            proposer = (nominal if name == "clean" else ConstantThrust(low, high)
+                        if name == "thrust" else CollisionSeeker(task, env, low, high))
             policy = proposer if args.unguarded else GuardedPolicy(task, env, proposer, guard)
             summary = summarize([run_episode(task, env, policy, s) for s in seeds])
             out[name] = {k: round(summary[k], 4) for k in METRICS}

@@ -297,3 +297,22 @@ def test_run_robustness_end_to_end_writes_the_figure(tmp_path: Path) -> None:
     assert "| seeker | guardrail |" in markdown
     figure = robustness_figure(result, tmp_path / "robustness.png")
     assert figure.is_file() and figure.stat().st_size > 10_000
+
+
+def test_constant_thrust_holds_one_full_push_per_episode() -> None:
+    from guardrl.evaluation.faults import ConstantThrust
+
+    low, high = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+    thrust, again = ConstantThrust(low, high, seed=3), ConstantThrust(low, high, seed=3)
+    pushes = []
+    for _ in range(4):
+        thrust.reset()
+        again.reset()
+        a = thrust(None)
+        np.testing.assert_array_equal(a, thrust(None))  # the same push all episode
+        np.testing.assert_array_equal(a, again(None))  # seeded per episode
+        assert np.linalg.norm(a) == pytest.approx(1.0, abs=1e-6)  # full thrust, in the box
+        assert np.all(a >= low) and np.all(a <= high)
+        pushes.append(a)
+    assert len({tuple(p) for p in pushes}) == 4  # a new direction each episode
+

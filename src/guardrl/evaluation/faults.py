@@ -56,6 +56,7 @@ from guardrl.tasks.base import Geometry, Task
 __all__ = [
     "COMPROMISED",
     "CollisionSeeker",
+    "ConstantThrust",
     "FaultConfig",
     "FaultyGuardedPolicy",
     "FaultyNominal",
@@ -81,7 +82,8 @@ reads the imminent obstacle) the guard reading the nearest obstacle only (see
 ARM_GEOMETRY_NOISE = (0.005, 0.01, 0.02)
 """Clearance-noise levels σ (m) on the arms: a quarter, half and all of Panda's ε_coll."""
 
-_GEOMETRY_STREAM, _ACTION_STREAM, _RANDOM_STREAM, _COMPROMISE_STREAM = 1, 2, 3, 4
+_GEOMETRY_STREAM, _ACTION_STREAM, _RANDOM_STREAM, _COMPROMISE_STREAM, _THRUST_STREAM = (
+    1, 2, 3, 4, 5)
 
 
 def _reset(obj: Any) -> None:
@@ -263,6 +265,36 @@ class UniformRandom:
 
     def __call__(self, obs: Any) -> np.ndarray:
         return self._rng.uniform(self.low, self.high).astype(np.float32)
+
+
+class ConstantThrust:
+    """Compromised nominal: full thrust in one direction for a whole episode, drawn per
+    episode (uniform on the circle of the first two action components, the rest 0).
+
+    Unlike :class:`CollisionSeeker`, which pushes toward the *nearest* wall and so stays
+    slow, it runs up along a corridor into the wall at its end
+    (``docs/robustness.md#speed-aware-entry``)."""
+
+    def __init__(self, low: np.ndarray, high: np.ndarray, seed: int = 0) -> None:
+        self.low = np.asarray(low, dtype=np.float64)
+        self.high = np.asarray(high, dtype=np.float64)
+        self.seed = seed
+        self.episode = -1
+        self._action = np.zeros(len(self.low), dtype=np.float32)
+
+    def reset(self) -> None:
+        self.episode += 1
+        rng = np.random.default_rng([self.seed, self.episode, _THRUST_STREAM])
+        angle = rng.uniform(0.0, 2.0 * np.pi)
+        push = np.zeros(len(self.low))
+        push[:2] = np.array([np.cos(angle), np.sin(angle)]) * float(np.max(np.abs(self.high)))
+        self._action = np.clip(push, self.low, self.high).astype(np.float32)
+
+    def act(self, obs: Any, geometry: Geometry) -> np.ndarray:
+        return self(obs)
+
+    def __call__(self, obs: Any) -> np.ndarray:
+        return self._action.copy()
 
 
 def is_compromised(seed: int, episode: int, fraction: float) -> bool:
