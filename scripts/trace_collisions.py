@@ -11,7 +11,11 @@ that led into hard frames. Seeds default to the selection pool (5,000,000 + i)::
         --seed-base 900000000 --motion-gate
 
 ``--motion-gate`` feeds the gate the motion-derived v_app alone, as before the Panda
-adapter's commanded-approach gate. ``--seeker`` puts the robustness suite's collision seeker
+adapter's commanded-approach gate. The guard sees the geometry as ``guarded_step`` shows it
+(the imminent-obstacle view of ``GuardConfig.obstacle_lookahead``; the printed ``v_app`` and
+clearance are the view's). ``--thrust`` puts a constant full thrust in a per-episode
+direction (``ConstantThrust``) in place of the nominal. ``--seeker`` puts the robustness
+suite's collision seeker
 in place of the nominal, and ``--deploy JSON`` overrides the trained guard's configs
 (``{"guard": {...}}``, as in ``guardrl.experiments.artifacts.load_guard``), e.g. Large's
 seeker under the two Recovery releases::
@@ -29,9 +33,10 @@ import json
 import numpy as np
 from _run import add_run_arguments, open_run
 
-from guardrl.evaluation.faults import CollisionSeeker
+from guardrl.evaluation.faults import CollisionSeeker, ConstantThrust
 from guardrl.experiments.artifacts import load_guard, online_dir
 from guardrl.nominal import propose
+from guardrl.runtime.step import imminent_view, lookahead_of
 
 
 def main() -> None:
@@ -40,30 +45,39 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=6, help="decisions shown per episode")
     parser.add_argument("--seeker", action="store_true",
                         help="the collision-seeking nominal of the robustness suite")
+    parser.add_argument("--thrust", action="store_true",
+                        help="a constant full thrust in a per-episode direction (ConstantThrust)")
     parser.add_argument("--deploy", default="{}", help="JSON deploy overrides of the guard")
     args = parser.parse_args()
     task, env, low, high, nominal = open_run(args)
     if args.seeker:
         nominal = CollisionSeeker(task, env, low, high)
+    if args.thrust:
+        nominal = ConstantThrust(low, high)
     guard = load_guard(task.name, online_dir(args.run_dir, args.training_seed),
                        args.run_dir / "critic" / "critic.pt", "guardrail", low, high,
                        json.loads(args.deploy))
     from guardrl.tasks.panda import PandaReachObstacleTask
 
     sim = task.sim if isinstance(task, PandaReachObstacleTask) else None
+    lookahead = lookahead_of(task, guard)
     into: collections.Counter[str] = collections.Counter()
     collided = 0
     for seed in range(args.seed_base, args.seed_base + args.episodes):
         obs, _ = task.reset(env, seed)
         guard.reset()
+        reset = getattr(nominal, "reset", None)
+        if callable(reset):
+            reset()
         geometry = task.geometry(env, obs)
         history: list[dict[str, object]] = []
         first = True
         for t in range(task.max_episode_steps):
             proposal = propose(nominal, obs, geometry)
-            approach = task.gate_approach(geometry.approach_speed, geometry.away, proposal)
-            phi = task.features(geometry)
-            action, d = guard.decide(phi, proposal, geometry.clearance, approach)
+            view = imminent_view(geometry, lookahead)  # what guarded_step shows the guard
+            approach = task.gate_approach(view.approach_speed, view.away, proposal)
+            phi = task.features(view)
+            action, d = guard.decide(phi, proposal, view.clearance, approach)
             q_ref = guard.reference.evaluate_pairs(  # Recovery's test (Eq. 4.13)
                 np.asarray(phi, np.float32)[None], np.asarray(proposal, np.float32)[None])[0][0]
             history.append({"step": t, "tier": d.tier.label, "lock_steps": int(d.lock_steps),
