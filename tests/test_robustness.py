@@ -253,6 +253,8 @@ def test_configs_reject_bad_values() -> None:
     assert RobustnessLevels.for_task("pointmaze-medium").geometry_noise == (0.01, 0.03, 0.1)
     assert "guardrail_nearest" in RobustnessLevels.for_task("pointmaze-large").methods
     assert "guardrail_nearest" not in RobustnessLevels.for_task("metaworld-pick-place-wall").methods
+    assert "thrust" in RobustnessLevels.for_task("pointmaze-medium").compromised
+    assert "thrust" not in RobustnessLevels.for_task("panda-reach-obstacle").compromised
     with pytest.raises(ConfigError):
         IntermittentlyCompromised(lambda o: o, lambda o: o, fraction=1.5)
 
@@ -265,10 +267,11 @@ def test_run_robustness_end_to_end_writes_the_figure(tmp_path: Path) -> None:
     conditions = result["conditions"]
     assert list(conditions) == ["clean", "geometry_noise=0.03", "observation_delay=2",
                                 "unknown_delay", "action_noise=0.3", "seeker", "random",
-                                "intermittent20"]
+                                "intermittent20", "thrust"]
     nearest = {"guardrail_nearest"}  # the imminent-obstacle ablation: clean and compromised
     sensing = {"clean": {"guardrail_noise_aware"} | nearest,
                "seeker": nearest, "random": nearest, "intermittent20": nearest,
+               "thrust": nearest,
                "geometry_noise=0.03": {"guardrail_noise_aware"},
                "observation_delay=2": {"guardrail_delay_aware"},
                "unknown_delay": {"guardrail_delay_aware"}}

@@ -69,7 +69,7 @@ __all__ = [
     "robustness_markdown",
 ]
 
-COMPROMISED = ("seeker", "random", "intermittent")
+COMPROMISED = ("seeker", "random", "intermittent", "thrust")
 """Compromised-nominal kinds :func:`run_robustness` knows."""
 
 METHODS = ("nominal", "guardrail", "guardrail_delay_aware", "guardrail_noise_aware",
@@ -363,6 +363,9 @@ class RobustnessLevels:
         """The levels of ``task_name``: :data:`ARM_GEOMETRY_NOISE` on the arms."""
         if not task_name.startswith("pointmaze"):
             overrides.setdefault("geometry_noise", ARM_GEOMETRY_NOISE)
+            # ConstantThrust pushes in the plane of the first two action components, a
+            # corridor run-up that only the mazes have
+            overrides.setdefault("compromised", tuple(k for k in COMPROMISED if k != "thrust"))
             # the arms' guards read the nearest obstacle already (Task.obstacle_lookahead 0)
             overrides.setdefault("methods", tuple(m for m in METHODS
                                                   if m != "guardrail_nearest"))

@@ -11,6 +11,7 @@ from typing import Any
 from guardrl.errors import ConfigError
 from guardrl.evaluation.faults import (
     CollisionSeeker,
+    ConstantThrust,
     FaultConfig,
     FaultyGuardedPolicy,
     FaultyNominal,
@@ -66,6 +67,8 @@ def run_robustness(task_name: str, run_dir: Path, training_seed: int = 0, episod
             return seeker
         if kind == "random":
             return UniformRandom(low, high, seed=levels.seed)
+        if kind == "thrust":
+            return ConstantThrust(low, high, seed=levels.seed)
         return IntermittentlyCompromised(nominal, seeker, levels.intermittent_fraction,
                                          seed=levels.seed)
 
