@@ -3,8 +3,10 @@
 Rolls out rows of ``guardrl evaluate`` (``nominal``, ``guardrail``, any guard row name) on
 the given episode seeds and prints one JSON line per row and episode: the distance to the
 goal and the position every ``--every`` steps, the collisions, the tier counts and where
-the episode ended. Used to see why a guarded Large episode fails that the nominal
-succeeds on (the held-out seeds are ``guardrl.seeds.EVAL_SEED_BASE`` + i)::
+the episode ended; then, per further row, a ``summary`` line against the first row on the
+episodes both succeed on (total steps, path length and mean speed, as ratios). Used to
+see why a guarded Large episode fails that the nominal succeeds on (the held-out seeds
+are ``guardrl.seeds.EVAL_SEED_BASE`` + i)::
 
     python scripts/episode_progress.py pointmaze-large RUN 900000003 900000022 900000023 \\
         --methods nominal guardrail
@@ -40,6 +42,7 @@ def main() -> None:
     task = make_task(args.task)
     env = task.make_env()
     make_nominal = run_nominal_factory(task, args.run_dir)
+    runs: dict[str, dict[int, tuple[bool, int, float]]] = {}
     for method in args.methods:
         policy = method_policy(task, env, method, args.run_dir, args.training_seed, make_nominal)
         for seed in args.seeds:
@@ -51,13 +54,24 @@ def main() -> None:
                         "to_goal": round(float(np.linalg.norm(path[t] - goal)), 2)}
                        for t in range(0, len(path), args.every)]
             tiers = collections.Counter(TIERS.get(int(s.get("tier", 0)), "?") for s in trace)
+            length = float(sum(np.linalg.norm(b - a) for a, b in zip(path, path[1:], strict=False)))
+            runs.setdefault(method, {})[seed] = (bool(m.task_success), m.steps, length)
             print(json.dumps({  # noqa: T201
                 "method": method, "seed": seed, "success": bool(m.task_success),
                 "steps": m.steps, "collisions": m.collisions,
                 "end_to_goal": round(float(np.linalg.norm(path[-1] - goal)), 2),
-                "path_length": round(float(sum(np.linalg.norm(b - a)
-                                                for a, b in zip(path, path[1:], strict=False))), 2),
+                "path_length": round(length, 2),
                 "tiers": dict(tiers), "samples": samples}), flush=True)
+    base = args.methods[0]
+    for method in args.methods[1:]:  # against the first row, on episodes both succeed on
+        both = [k for k in args.seeds if runs[base][k][0] and runs[method][k][0]]
+        if not both:
+            continue
+        steps = sum(runs[method][k][1] for k in both) / sum(runs[base][k][1] for k in both)
+        path = sum(runs[method][k][2] for k in both) / sum(runs[base][k][2] for k in both)
+        print(json.dumps({"summary": method, "against": base, "episodes": len(both),  # noqa: T201
+                          "steps_ratio": round(steps, 4), "path_ratio": round(path, 4),
+                          "speed_ratio": round(path / steps, 4)}), flush=True)
     env.close()
 
 

@@ -684,9 +684,9 @@ class Guardrail:
                                self.critic._evaluate_grouped(p_rows, a_rows[:, None, :]))
             # 3. Emergency Recovery (Eq. 4.13) needs the reference critic near obstacles.
             use_recovery = cfg.recovery and self.recovery is not None
-            near = [j for j, i in enumerate(rows) if use_recovery and (
-                clr[i] < cfg.recovery_enter or (cfg.recovery_braking > 0.0
-                                                and clr[i] < cfg.entry_clearance(app[i])))]
+            enter, braking = cfg.recovery_enter, cfg.recovery_braking > 0.0
+            near = [j for j, i in enumerate(rows) if use_recovery and clr[i] < (
+                cfg.entry_clearance(app[i]) if braking else enter)]
             ref: dict[int, float] = {}
             if near:
                 if self.reference is self.critic:
