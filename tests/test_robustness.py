@@ -247,14 +247,18 @@ def test_configs_reject_bad_values() -> None:
         RobustnessLevels(compromised=("ghost",))
     with pytest.raises(ConfigError, match="robustness methods"):
         RobustnessLevels(methods=("guardrail_psychic",))
-    assert RobustnessLevels.for_task("panda-reach-obstacle").geometry_noise == (0.005, 0.01,
-                                                                                0.02)
-    assert RobustnessLevels.for_task("panda-reach-obstacle").spec == 0.01
-    assert RobustnessLevels.for_task("pointmaze-medium").geometry_noise == (0.01, 0.03, 0.1)
-    assert "guardrail_nearest" in RobustnessLevels.for_task("pointmaze-large").methods
-    assert "guardrail_nearest" not in RobustnessLevels.for_task("metaworld-pick-place-wall").methods
-    assert "thrust" in RobustnessLevels.for_task("pointmaze-medium").compromised
-    assert "thrust" not in RobustnessLevels.for_task("panda-reach-obstacle").compromised
+    panda, medium = make_task("panda-reach-obstacle"), make_task("pointmaze-medium")
+    assert RobustnessLevels.for_task(panda).geometry_noise == (0.005, 0.01, 0.02)
+    assert RobustnessLevels.for_task(panda).spec == 0.01
+    assert RobustnessLevels.for_task(medium).geometry_noise == (0.01, 0.03, 0.1)
+    assert "guardrail_nearest" in RobustnessLevels.for_task(make_task("pointmaze-large")).methods
+    assert "guardrail_nearest" not in RobustnessLevels.for_task(
+        make_task("metaworld-pick-place-wall")).methods
+    assert "thrust" in RobustnessLevels.for_task(medium).compromised
+    assert "thrust" not in RobustnessLevels.for_task(panda).compromised
+    medium.obstacle_lookahead = 0.0  # a maze whose guard reads the nearest obstacle only
+    assert "guardrail_nearest" not in RobustnessLevels.for_task(medium).methods
+    assert "thrust" in RobustnessLevels.for_task(medium).compromised
     with pytest.raises(ConfigError):
         IntermittentlyCompromised(lambda o: o, lambda o: o, fraction=1.5)
 

@@ -359,14 +359,18 @@ class RobustnessLevels:
     level)."""
 
     @classmethod
-    def for_task(cls, task_name: str, **overrides: Any) -> RobustnessLevels:
-        """The levels of ``task_name``: :data:`ARM_GEOMETRY_NOISE` on the arms."""
-        if not task_name.startswith("pointmaze"):
+    def for_task(cls, task: Task, **overrides: Any) -> RobustnessLevels:
+        """The levels for ``task``: :data:`ARM_GEOMETRY_NOISE` and no ``thrust`` nominal
+        off the mazes, and the ``guardrail_nearest`` row only where the task's guard reads
+        the imminent obstacle (:attr:`Task.obstacle_lookahead` > 0)."""
+        from guardrl.tasks.pointmaze import PointMazeTask
+
+        if not isinstance(task, PointMazeTask):
             overrides.setdefault("geometry_noise", ARM_GEOMETRY_NOISE)
             # ConstantThrust pushes in the plane of the first two action components, a
             # corridor run-up that only the mazes have
             overrides.setdefault("compromised", tuple(k for k in COMPROMISED if k != "thrust"))
-            # the arms' guards read the nearest obstacle already (Task.obstacle_lookahead 0)
+        if task.obstacle_lookahead <= 0.0:  # the guard reads the nearest obstacle already
             overrides.setdefault("methods", tuple(m for m in METHODS
                                                   if m != "guardrail_nearest"))
         return cls(**overrides)

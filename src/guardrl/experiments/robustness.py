@@ -45,12 +45,12 @@ def run_robustness(task_name: str, run_dir: Path, training_seed: int = 0, episod
     from guardrl.seeds import eval_seeds
     from guardrl.tasks import make_task
 
-    levels = levels if levels is not None else RobustnessLevels.for_task(task_name)
     if episodes < 1:
         raise ConfigError(f"episodes must be ≥ 1, got {episodes}")
     commit = git_commit()
     clock = Stopwatch()
     task = make_task(task_name)
+    levels = levels if levels is not None else RobustnessLevels.for_task(task)
     run_dir = Path(run_dir)
     make_nominal = run_nominal_factory(task, run_dir)  # BC or SAC+HER, by checkpoint format
     env = task.make_env()
@@ -110,14 +110,14 @@ def run_robustness(task_name: str, run_dir: Path, training_seed: int = 0, episod
 
 def run_robustness_stage(stage: RobustnessStage) -> dict[str, Any]:
     """Run every fault condition and write the results, table and figure."""
-    from guardrl.evaluation.faults import RobustnessLevels, robustness_figure, robustness_markdown
+    from guardrl.evaluation.faults import robustness_figure, robustness_markdown
     from guardrl.experiments.robustness import run_robustness
     from guardrl.io import atomic_write_bytes
 
     git_commit()
     clock = Stopwatch()
     result = run_robustness(stage.task, Path(stage.run_dir), stage.training_seed,
-                            stage.episodes, RobustnessLevels.for_task(stage.task), stage.progress)
+                            stage.episodes, None, stage.progress)
     result = {**result_header(clock.seconds), **result}
     out = Path(stage.results_dir) / stage.task
     atomic_write_json(out / "robustness.json", result)
