@@ -483,7 +483,7 @@ def record(run: Run, guard: Guardrail, seeds: list[int], branch_guard: Guardrail
                       "qs_ref": rs, "mc_nom": mc_n, "k_nom": k_n, "mc_guard": mc_g,
                       "k_guard": k_g, "features": feat, "nominal": a_nom,
                       "qpos": data.qpos.copy(), "qvel": data.qvel.copy()}
-            action, d, _, _ = guarded_step(task, guard, geom, a_nom, feat)
+            action, d, *_ = guarded_step(task, guard, geom, a_nom, feat)
             obs, _, terminated, truncated, info = env.step(action)
             geom = task.geometry(env, obs, action)
             hard = task.hard(geom)

@@ -11,14 +11,13 @@ that led into hard frames. Seeds default to the selection pool (5,000,000 + i)::
         --seed-base 900000000 --motion-gate
 
 ``--motion-gate`` feeds the gate the motion-derived v_app alone, as before the Panda
-adapter's commanded-approach gate. The guard sees the geometry as ``guarded_step`` shows it
-(the imminent-obstacle view of ``GuardConfig.obstacle_lookahead``; the printed ``v_app`` and
-clearance are the view's). ``--thrust`` puts a constant full thrust in a per-episode
-direction (``ConstantThrust``) in place of the nominal. ``--seeker`` puts the robustness
-suite's collision seeker
-in place of the nominal, and ``--deploy JSON`` overrides the trained guard's configs
-(``{"guard": {...}}``, as in ``guardrl.experiments.artifacts.load_guard``), e.g. Large's
-seeker under the two Recovery releases::
+adapter's commanded-approach gate. Each decision is ``guarded_step``'s own (with the
+imminent-obstacle view of ``GuardConfig.obstacle_lookahead``; the printed ``v_app`` is the
+gate's; the sensing options are not applied). ``--thrust`` puts a constant full thrust
+in a per-episode direction (``ConstantThrust``) in place of the nominal. ``--seeker`` puts
+the robustness suite's collision seeker in place of the nominal, and ``--deploy JSON``
+overrides the trained guard's configs (``{"guard": {...}}``, as in
+``guardrl.experiments.artifacts.load_guard``), e.g. Large's seeker under the two Recovery releases::
 
     python scripts/trace_collisions.py pointmaze-large RUN 5 --seeker --steps 12 \
         --deploy '{"guard": {"recovery_release": "settled"}}'
@@ -36,7 +35,7 @@ from _run import add_run_arguments, open_run
 from guardrl.evaluation.faults import CollisionSeeker, ConstantThrust
 from guardrl.experiments.artifacts import load_guard, online_dir
 from guardrl.nominal import propose
-from guardrl.runtime.step import imminent_view, lookahead_of
+from guardrl.runtime.step import guarded_step
 
 
 def main() -> None:
@@ -60,7 +59,6 @@ def main() -> None:
     from guardrl.tasks.panda import PandaReachObstacleTask
 
     sim = task.sim if isinstance(task, PandaReachObstacleTask) else None
-    lookahead = lookahead_of(task, guard)
     into: collections.Counter[str] = collections.Counter()
     collided = 0
     for seed in range(args.seed_base, args.seed_base + args.episodes):
@@ -74,10 +72,7 @@ def main() -> None:
         first = True
         for t in range(task.max_episode_steps):
             proposal = propose(nominal, obs, geometry)
-            view = imminent_view(geometry, lookahead)  # what guarded_step shows the guard
-            approach = task.gate_approach(view.approach_speed, view.away, proposal)
-            phi = task.features(view)
-            action, d = guard.decide(phi, proposal, view.clearance, approach)
+            action, d, _, approach, phi = guarded_step(task, guard, geometry, proposal)
             q_ref = guard.reference.evaluate_pairs(  # Recovery's test (Eq. 4.13)
                 np.asarray(phi, np.float32)[None], np.asarray(proposal, np.float32)[None])[0][0]
             history.append({"step": t, "tier": d.tier.label, "lock_steps": int(d.lock_steps),

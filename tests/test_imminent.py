@@ -30,9 +30,10 @@ BOXES = WallBoxes(centers=np.array([[0.5, -0.5], [1.5, -0.5], [3.0, 0.5]]),
 def test_first_hit_skips_the_flush_neighbour_and_finds_the_wall_ahead() -> None:
     hit = BOXES.first_hit(np.array([0.8, 0.3]), np.array([1.5, 0.0]), 0.1)
     assert hit is not None
-    distance, away = hit
+    distance, away, box = hit
     assert distance == pytest.approx(1.7)  # to x = 2.5, not to the floor's seam at x = 1
     np.testing.assert_allclose(away, [-1.0, 0.0], atol=1e-12)
+    assert box == 2
 
 
 def test_first_hit_of_a_straight_approach_is_the_box_below() -> None:

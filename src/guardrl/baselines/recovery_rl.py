@@ -561,7 +561,7 @@ class RecoveryRLLearner:
             features = task.features(geometry)
             self._record(rows, features, greedy_action(self.nominal, obs), geometry)
             proposed = sample_action(self.nominal, obs, st.rng)
-            action, decision, _, _ = guarded_step(task, self.switch, geometry, proposed,
+            action, decision, *_ = guarded_step(task, self.switch, geometry, proposed,
                                                   features)
             recovery += int(decision.tier == Tier.RECOVERY)
             obs, _, terminated, truncated, info = env.step(action)

@@ -103,7 +103,7 @@ class GuardedPolicy:
                stamp: int | None = None) -> np.ndarray:
         """The guard's action for ``proposal`` given the geometry it is shown (measured at
         step ``stamp`` of the episode, where known); counts it."""
-        action, decision, _, _ = guarded_step(self.task, self.guard, geometry, proposal,
+        action, decision, *_ = guarded_step(self.task, self.guard, geometry, proposal,
                                               sensing=self.sensing, stamp=stamp)
         tier = decision.tier
         previous, self.last_tier = self.last_tier, int(tier)

@@ -44,6 +44,9 @@ class GuardedStep(NamedTuple):
     """d_obs the guard was shown."""
     approach: float
     """v_app the gate and the emergency test read for this proposal."""
+    features: np.ndarray
+    """φ(s) the guard decided on (for the geometry it was shown, after the imminent view and
+    any sensing estimate)."""
 
 
 def lookahead_of(task: Task, guard: Any) -> float:
@@ -99,13 +102,14 @@ def guarded_step(task: Task, guard: Decider, geometry: Geometry, proposal: np.nd
         except StaleObservationError as exc:
             if guard.config.on_invalid == "raise":  # type: ignore[attr-defined]
                 raise
-            action, decision = guard.fail_safe(  # type: ignore[attr-defined]
-                task.features(geometry), proposal, str(exc))
+            phi = task.features(geometry)
+            fail_safe = guard.fail_safe  # type: ignore[attr-defined]
+            action, decision = fail_safe(phi, proposal, str(exc))
             sensing.record(action)
-            return GuardedStep(action, decision, math.nan, math.nan)
+            return GuardedStep(action, decision, math.nan, math.nan, phi)
     approach = task.gate_approach(geometry.approach_speed, geometry.away, proposal)
     phi = task.features(geometry) if features is None else features
     action, decision = guard.decide(phi, proposal, geometry.clearance, approach)
     if sensing is not None:
         sensing.record(action)
-    return GuardedStep(action, decision, geometry.clearance, approach)
+    return GuardedStep(action, decision, geometry.clearance, approach, phi)

@@ -297,7 +297,7 @@ class GuardedEnv(gym.ActionWrapper[Any, np.ndarray, np.ndarray], gym.utils.Recor
             decision.invalid_reason = self._obs_error
             clearance = approach = math.nan
         else:
-            executed, decision, clearance, approach = guarded_step(
+            executed, decision, clearance, approach, _ = guarded_step(
                 self.task, self.guard, geometry, nominal, sensing=self.sensing,
                 stamp=self._stamp)
         self.last_decision = decision

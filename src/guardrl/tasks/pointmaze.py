@@ -109,6 +109,11 @@ class WallBoxes:
         Inside a box the distance is negative (penetration depth) and the vector points
         out through the nearest face.
         """
+        distance, away, _ = self.nearest_box(point)
+        return distance, away
+
+    def nearest_box(self, point: np.ndarray) -> tuple[float, np.ndarray, int]:
+        """:meth:`nearest` and the index of the box it is measured to."""
         offset = point[None, :] - self.centers
         excess = np.abs(offset) - self.half_sizes
         outside = np.maximum(excess, 0.0)
@@ -124,14 +129,15 @@ class WallBoxes:
             axis = int(np.argmax(excess[i]))
             away = np.zeros(2)
             away[axis] = 1.0 if offset[i, axis] >= 0.0 else -1.0
-        return float(signed[i]), away
+        return float(signed[i]), away, i
 
     def first_hit(self, point: np.ndarray, velocity: np.ndarray,
-                  radius: float) -> tuple[float, np.ndarray] | None:
+                  radius: float) -> tuple[float, np.ndarray, int] | None:
         """The box that a disc of ``radius`` at ``point`` moving along ``velocity`` in a
-        straight line touches first: its distance from ``point`` and the unit vector away
-        from its nearest point (as :meth:`nearest`, for that box alone); None when the path
-        touches no box, the disc already overlaps one, or the motion is (near) zero.
+        straight line touches first: its distance from ``point``, the unit vector away
+        from its nearest point (as :meth:`nearest`, for that box alone) and its index; None
+        when the path touches no box, the disc already overlaps one, or the motion is
+        (near) zero.
 
         A slab test of the ray from ``point`` against every box grown by ``radius``. A wall
         the disc slides along, parallel, is not on the path, nor is its flush neighbour."""
@@ -161,7 +167,7 @@ class WallBoxes:
         distance = float(np.hypot(offset[0], offset[1]))
         if distance <= 0.0:
             return None
-        return distance, offset / distance
+        return distance, offset / distance, i
 
 
 class MazePlanner:
@@ -354,11 +360,11 @@ class PointMazeTask(Task):
         state, goal = self._unpack(obs)
         position, velocity = state[:2], state[2:4]
         walls = self.walls(env)
-        distance, away = walls.nearest(position)
+        distance, away, box = walls.nearest_box(position)
         goal_distance = float(np.linalg.norm(goal - position))
         ahead = None
         hit = walls.first_hit(position, velocity, BALL_RADIUS)
-        if hit is not None and abs(hit[0] - distance) > 1e-9:  # another box than the nearest
+        if hit is not None and hit[2] != box:  # another box than the nearest
             ahead = Ahead(clearance=hit[0] - BALL_RADIUS, away=hit[1],
                           approach_speed=float(-velocity @ hit[1]))
         return Geometry(
