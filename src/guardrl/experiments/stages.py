@@ -208,6 +208,10 @@ HALF_TRUST = "_trust0.25"
 """Row suffix: deploy with a trust radius δ of 0.25 (Meta-World's preset: 0.30, Table B.6:
 0.5), the ablation row of a smaller correction."""
 
+WIDE_TRUST = "_trust0.75"
+"""Row suffix: deploy with a trust radius δ of 0.75 (PointMaze's preset: Table B.3's 0.5),
+the ablation row of a larger correction (``docs/results/pointmaze.md#the-time-cost``)."""
+
 SETTLED_RELEASE = "_settled_release"
 """Row suffix: deploy with the motion-and-risk Recovery release (``recovery_release=
 "settled"``, PointMaze's preset) on a task whose preset releases at the exit clearance."""
@@ -222,6 +226,7 @@ ROW_DEPLOYS: dict[str, dict[str, dict[str, Any]]] = {
     LONG_LOCK: {"guard": {"recovery_max_lock": 20}},
     ALL_DIMS: {"guard": {"held_action_dims": ()}},
     HALF_TRUST: {"guard": {"trust_radius": 0.25}},
+    WIDE_TRUST: {"guard": {"trust_radius": 0.75}},
     SETTLED_RELEASE: {"guard": {"recovery_release": "settled"}},
     NEAREST_OBSTACLE: {"guard": {"obstacle_lookahead": 0.0}},
 }
