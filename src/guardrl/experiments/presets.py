@@ -97,6 +97,10 @@ POINTMAZE_PRESET = TaskPreset(
         # proposal that approaches goes to soft correction: the _settled_release rows are
         # the ablation (docs/presets.md#pointmaze-recovery_release)
         recovery_release="exit", recovery_handover=20,
+        # trust radius 0.75, not Table B.3's 0.5: every accepted correction sat on the
+        # 0.5 boundary, and the wider region moves work from Recovery to the soft tier;
+        # the _trust0.5 rows are the ablation (docs/presets.md#pointmaze-trust_radius)
+        trust_radius=0.75,
     ),
     # residual amplitude 2 (Table B.4 gives none), so Recovery can reverse a full-thrust
     # nominal (docs/presets.md#pointmaze-recovery_scale)
@@ -108,7 +112,7 @@ POINTMAZE_PRESET = TaskPreset(
     evaluate_methods=("nominal", "guardrail", "soft_only", "recovery_only",
                       "guardrail_uncalibrated", "soft_only_uncalibrated",
                       "guardrail_settled_release", "recovery_only_settled_release",
-                      "guardrail_nearest"),
+                      "guardrail_nearest", "guardrail_trust0.5", "soft_only_trust0.5"),
 )
 """PointMaze Medium and Large (Tables A.1, B.1-B.4)."""
 

@@ -209,8 +209,12 @@ HALF_TRUST = "_trust0.25"
 0.5), the ablation row of a smaller correction."""
 
 WIDE_TRUST = "_trust0.75"
-"""Row suffix: deploy with a trust radius δ of 0.75 (PointMaze's preset: Table B.3's 0.5),
-the ablation row of a larger correction (``docs/results/pointmaze.md#the-time-cost``)."""
+"""Row suffix: deploy with a trust radius δ of 0.75 (PointMaze's preset since December 2026;
+its guards before were trained with Table B.3's 0.5), a larger correction."""
+
+TABLE_TRUST = "_trust0.5"
+"""Row suffix: deploy with Table B.3's trust radius δ = 0.5 on a guard whose preset widens it
+(PointMaze: 0.75), the ablation row of the wider trust region."""
 
 SETTLED_RELEASE = "_settled_release"
 """Row suffix: deploy with the motion-and-risk Recovery release (``recovery_release=
@@ -227,6 +231,7 @@ ROW_DEPLOYS: dict[str, dict[str, dict[str, Any]]] = {
     ALL_DIMS: {"guard": {"held_action_dims": ()}},
     HALF_TRUST: {"guard": {"trust_radius": 0.25}},
     WIDE_TRUST: {"guard": {"trust_radius": 0.75}},
+    TABLE_TRUST: {"guard": {"trust_radius": 0.5}},
     SETTLED_RELEASE: {"guard": {"recovery_release": "settled"}},
     NEAREST_OBSTACLE: {"guard": {"obstacle_lookahead": 0.0}},
 }
