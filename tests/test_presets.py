@@ -47,6 +47,8 @@ def test_row_names_name_their_ablation() -> None:
                                                                    exit_release)
     assert split_method("soft_only_trust0.75") == ("soft_only", True,
                                                    {"guard": {"trust_radius": 0.75}})
+    assert split_method("guardrail_trust0.5_uncalibrated") == (
+        "guardrail", False, {"guard": {"trust_radius": 0.5}})
     # a stage-wide deployment override keeps its other fields; the row's own field wins
     merged = merge_deploys({"guard": {"hinge_ratio": 0.5, "recovery_release": "settled"},
                             "recovery": {"scale": 1.0}}, exit_release)
