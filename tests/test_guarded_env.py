@@ -93,7 +93,8 @@ def test_info_reports_each_decision(task: PointMazeTask) -> None:
     assert gated["hard_risk_before"] is None and gated["approach_speed"] <= 0.01
     assert soft["accepted"] and soft["hard_risk_after"] < soft["hard_risk_before"]
     assert any(soft["triggers"].values())
-    assert np.linalg.norm(soft["executed_action"] - WALL_HEADING) <= 0.5 + 1e-6
+    radius = env.guard.config.trust_radius  # the trust region (Eq. 4.18) holds
+    assert np.linalg.norm(soft["executed_action"] - WALL_HEADING) <= radius + 1e-6
     assert seen["recovery"]["lock_steps"] >= 1
     env.close()
 
