@@ -97,9 +97,10 @@ POINTMAZE_PRESET = TaskPreset(
         # proposal that approaches goes to soft correction: the _settled_release rows are
         # the ablation (docs/presets.md#pointmaze-recovery_release)
         recovery_release="exit", recovery_handover=20,
-        # trust radius 0.75, not Table B.3's 0.5: every accepted correction sat on the
-        # 0.5 boundary, and the wider region moves work from Recovery to the soft tier;
-        # the _trust0.5 rows are the ablation (docs/presets.md#pointmaze-trust_radius)
+        # trust radius 0.75, not Table B.3's 0.5: the accepted corrections sat on the
+        # 0.5 boundary (mean norm 0.498), and the wider region moves work from Recovery
+        # to the soft tier; the _trust0.5 rows are the ablation
+        # (docs/presets.md#pointmaze-trust_radius)
         trust_radius=0.75,
     ),
     # residual amplitude 2 (Table B.4 gives none), so Recovery can reverse a full-thrust

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -204,17 +205,11 @@ ALL_DIMS = "_all_dims"
 """Row suffix: deploy with a soft correction that may move every action component
 (``held_action_dims=()``, the thesis), for a guard whose config holds some."""
 
-HALF_TRUST = "_trust0.25"
-"""Row suffix: deploy with a trust radius δ of 0.25 (Meta-World's preset: 0.30, Table B.6:
-0.5), the ablation row of a smaller correction."""
-
-WIDE_TRUST = "_trust0.75"
-"""Row suffix: deploy with a trust radius δ of 0.75 (PointMaze's preset since December 2026;
-its guards before were trained with Table B.3's 0.5), a larger correction."""
-
-TABLE_TRUST = "_trust0.5"
-"""Row suffix: deploy with Table B.3's trust radius δ = 0.5 on a guard whose preset widens it
-(PointMaze: 0.75), the ablation row of the wider trust region."""
+TRUST_RADIUS = re.compile(r"_trust(\d+(?:\.\d+)?)$")
+"""Row suffix ``_trust<δ>``: deploy with trust radius δ (``trust_radius``), e.g.
+``_trust0.25`` (a smaller correction than Meta-World's preset 0.30), ``_trust0.5``
+(Table B.3's value on PointMaze, whose preset widens it to 0.75) or ``_trust0.75`` (the
+wider region on guards trained with 0.5)."""
 
 SETTLED_RELEASE = "_settled_release"
 """Row suffix: deploy with the motion-and-risk Recovery release (``recovery_release=
@@ -229,13 +224,11 @@ ROW_DEPLOYS: dict[str, dict[str, dict[str, Any]]] = {
     HANDOVER: {"guard": {"recovery_handover": HANDOVER_STEPS}},
     LONG_LOCK: {"guard": {"recovery_max_lock": 20}},
     ALL_DIMS: {"guard": {"held_action_dims": ()}},
-    HALF_TRUST: {"guard": {"trust_radius": 0.25}},
-    WIDE_TRUST: {"guard": {"trust_radius": 0.75}},
-    TABLE_TRUST: {"guard": {"trust_radius": 0.5}},
     SETTLED_RELEASE: {"guard": {"recovery_release": "settled"}},
     NEAREST_OBSTACLE: {"guard": {"obstacle_lookahead": 0.0}},
 }
-"""Row-name suffixes that deploy a trained guard with config overrides (one ablation each)."""
+"""Row-name suffixes that deploy a trained guard with config overrides (one ablation each);
+:data:`TRUST_RADIUS` is the one suffix with a value in it."""
 
 
 def split_method(method: str) -> tuple[str, bool, dict[str, dict[str, Any]]]:
@@ -252,6 +245,10 @@ def split_method(method: str) -> tuple[str, bool, dict[str, dict[str, Any]]]:
             if method.endswith(suffix):
                 method, stripped = method.removesuffix(suffix), True
                 deploy = merge_deploys(overrides, deploy)
+        radius = TRUST_RADIUS.search(method)
+        if radius is not None:
+            method, stripped = method[: radius.start()], True
+            deploy = merge_deploys({"guard": {"trust_radius": float(radius.group(1))}}, deploy)
     return method, calibrated, deploy
 
 
