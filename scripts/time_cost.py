@@ -29,7 +29,7 @@ from guardrl.experiments.artifacts import method_policy
 from guardrl.nominal import propose
 from guardrl.nominal.load import run_nominal_factory
 from guardrl.runtime.records import Tier
-from guardrl.runtime.step import imminent_view, lookahead_of
+from guardrl.runtime.step import corner_of, imminent_view, lookahead_of
 from guardrl.seeds import eval_seeds, selection_seeds
 from guardrl.tasks import make_task
 
@@ -42,12 +42,12 @@ Row = tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 def recording(policy: Any, task: Any, rows: list[Row]) -> Any:
     """``policy`` with its ``act`` wrapped to append (tier, a_nom, a_exec, v, ĝ) per step;
     a Recovery step that no longer approaches is tier ``recovery_receding``."""
-    tau = lookahead_of(task, policy.guard)
+    tau, corner = lookahead_of(task, policy.guard), corner_of(policy.guard)
 
     def act(obs: Any, geometry: Any) -> np.ndarray:
         proposal = np.asarray(propose(policy.nominal, obs, geometry), dtype=np.float64)
         action = policy.decide(proposal, geometry)
-        seen = imminent_view(geometry, tau)
+        seen = imminent_view(geometry, tau, corner)
         tier = TIERS.get(policy.last_tier, str(policy.last_tier))
         if tier == "recovery" and seen.approach_speed <= 0.0:
             tier = "recovery_receding"

@@ -16,7 +16,7 @@ import pytest
 
 from guardrl.errors import ConfigError
 from guardrl.runtime.config import GuardConfig
-from guardrl.runtime.step import guarded_step, imminent_view, lookahead_of
+from guardrl.runtime.step import corner_of, guarded_step, imminent_view, lookahead_of
 from guardrl.tasks import Geometry
 from guardrl.tasks.base import Ahead
 from guardrl.tasks.pointmaze import BALL_RADIUS, PointMazeTask, WallBoxes
@@ -91,6 +91,48 @@ def test_imminent_view_keeps_a_faster_approach_to_the_nearest() -> None:
                  approach_speed=2.0, goal_distance=1.0,
                  ahead=Ahead(clearance=0.3, away=np.array([-1.0, 0.0]), approach_speed=0.5))
     assert imminent_view(g, 0.5) is g
+
+
+def test_corner_view_reads_both_walls_as_one_obstacle(
+        medium: tuple[PointMazeTask, gym.Env[Any, Any]]) -> None:
+    task, env = medium
+    diagonal = np.array([-1.0, -1.0]) / np.sqrt(2.0)
+    # v = (2, 0) picks the wall ahead and v = (1, 0) the nearest (0.4 - 0.2 = 0.2 >= 0.2):
+    # the committed view switches walls between the two, the corner view reads one ĝ
+    fast = task.geometry(env, place(env, (-1.5, 2.7), (2.0, 0.0)))
+    slow = task.geometry(env, place(env, (-1.5, 2.7), (1.0, 0.0)))
+    assert fast.ahead is not None and slow.ahead is not None
+    np.testing.assert_allclose(imminent_view(fast, 0.2).away, [-1.0, 0.0], atol=1e-9)
+    assert imminent_view(slow, 0.2) is slow
+    for g, speed in ((fast, 2.0), (slow, 1.0)):
+        seen = imminent_view(g, 0.2, corner=0.45)  # the wall ahead is 0.4 away
+        np.testing.assert_allclose(seen.away, diagonal, atol=1e-9)
+        assert seen.approach_speed == pytest.approx(speed / np.sqrt(2.0))
+        assert seen.clearance == g.clearance and seen.ahead is None
+    # the wall ahead beyond the corner clearance, or τ = 0: the committed view
+    np.testing.assert_allclose(imminent_view(fast, 0.2, corner=0.3).away, [-1.0, 0.0],
+                               atol=1e-9)
+    assert imminent_view(fast, 0.0, corner=0.45) is fast
+
+
+def test_guarded_step_reads_the_configured_corner(
+        medium: tuple[PointMazeTask, gym.Env[Any, Any]]) -> None:
+    task, env = medium
+    g = task.geometry(env, place(env, (-1.5, 2.7), (1.0, 0.0)))
+    corner, committed = _Spy(GuardConfig(corner_clearance=0.45)), _Spy(GuardConfig())
+    for spy in (corner, committed):
+        guarded_step(task, spy, g, np.zeros(2, dtype=np.float32))
+    assert corner_of(corner) == 0.45 and corner_of(committed) == 0.0
+    assert corner_of(_Spy(None)) == 0.0
+    np.testing.assert_allclose(corner.seen[0][0][:2], [-np.sqrt(0.5)] * 2, atol=1e-6)
+    assert corner.seen[0][1] == pytest.approx(np.sqrt(0.5))
+    np.testing.assert_allclose(committed.seen[0][0][:2], [0.0, -1.0], atol=1e-6)
+
+
+@pytest.mark.parametrize("bad", [-0.1, float("nan"), "0.4"])
+def test_corner_clearance_must_be_a_non_negative_number(bad: object) -> None:
+    with pytest.raises(ConfigError, match="corner_clearance"):
+        GuardConfig(corner_clearance=bad)  # type: ignore[arg-type]
 
 
 class _Spy:

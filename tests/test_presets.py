@@ -49,6 +49,10 @@ def test_row_names_name_their_ablation() -> None:
                                                    {"guard": {"trust_radius": 0.75}})
     assert split_method("guardrail_trust0.5_uncalibrated") == (
         "guardrail", False, {"guard": {"trust_radius": 0.5}})
+    assert split_method("guardrail_corner0.45") == ("guardrail", True,
+                                                    {"guard": {"corner_clearance": 0.45}})
+    assert split_method("guardrail_corner0.45_trust0.5") == (
+        "guardrail", True, {"guard": {"corner_clearance": 0.45, "trust_radius": 0.5}})
     # a stage-wide deployment override keeps its other fields; the row's own field wins
     merged = merge_deploys({"guard": {"hinge_ratio": 0.5, "recovery_release": "settled"},
                             "recovery": {"scale": 1.0}}, exit_release)

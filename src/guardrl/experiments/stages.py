@@ -205,11 +205,18 @@ ALL_DIMS = "_all_dims"
 """Row suffix: deploy with a soft correction that may move every action component
 (``held_action_dims=()``, the thesis), for a guard whose config holds some."""
 
-TRUST_RADIUS = re.compile(r"_trust(\d+(?:\.\d+)?)$")
-"""Row suffix ``_trust<δ>``: deploy with trust radius δ (``trust_radius``), e.g.
-``_trust0.25`` (a smaller correction than Meta-World's preset 0.30), ``_trust0.5``
-(Table B.3's value on PointMaze, whose preset widens it to 0.75) or ``_trust0.75`` (the
-wider region on guards trained with 0.5)."""
+VALUED_SUFFIXES: dict[str, str] = {
+    "trust": "trust_radius",
+    "corner": "corner_clearance",
+}
+"""Row suffixes ``_<name><value>`` that deploy with one guard field set to the value:
+``_trust<δ>`` the trust radius δ (``trust_radius``), e.g. ``_trust0.25`` (a smaller
+correction than Meta-World's preset 0.30) or ``_trust0.5`` (Table B.3's value on PointMaze,
+whose preset widens it to 0.75); ``_corner<c>`` the corner view within clearance c
+(``corner_clearance``, docs/robustness.md#corner-view), e.g. ``_corner0.45``."""
+
+VALUED_SUFFIX = re.compile(r"_(" + "|".join(VALUED_SUFFIXES) + r")(\d+(?:\.\d+)?)$")
+"""The pattern of :data:`VALUED_SUFFIXES`."""
 
 SETTLED_RELEASE = "_settled_release"
 """Row suffix: deploy with the motion-and-risk Recovery release (``recovery_release=
@@ -228,7 +235,7 @@ ROW_DEPLOYS: dict[str, dict[str, dict[str, Any]]] = {
     NEAREST_OBSTACLE: {"guard": {"obstacle_lookahead": 0.0}},
 }
 """Row-name suffixes that deploy a trained guard with config overrides (one ablation each);
-:data:`TRUST_RADIUS` is the one suffix with a value in it."""
+:data:`VALUED_SUFFIXES` are the ones with a value in them."""
 
 
 def split_method(method: str) -> tuple[str, bool, dict[str, dict[str, Any]]]:
@@ -245,10 +252,11 @@ def split_method(method: str) -> tuple[str, bool, dict[str, dict[str, Any]]]:
             if method.endswith(suffix):
                 method, stripped = method.removesuffix(suffix), True
                 deploy = merge_deploys(overrides, deploy)
-        radius = TRUST_RADIUS.search(method)
-        if radius is not None:
-            method, stripped = method[: radius.start()], True
-            deploy = merge_deploys({"guard": {"trust_radius": float(radius.group(1))}}, deploy)
+        valued = VALUED_SUFFIX.search(method)
+        if valued is not None:
+            method, stripped = method[: valued.start()], True
+            field = VALUED_SUFFIXES[valued.group(1)]
+            deploy = merge_deploys({"guard": {field: float(valued.group(2))}}, deploy)
     return method, calibrated, deploy
 
 

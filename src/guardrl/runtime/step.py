@@ -61,7 +61,15 @@ def lookahead_of(task: Task, guard: Any) -> float:
     return float(task.obstacle_lookahead if tau is None else tau)
 
 
-def imminent_view(geometry: Geometry, lookahead: float) -> Geometry:
+def corner_of(guard: Any) -> float:
+    """The corner clearance of the imminent-obstacle view for ``guard``
+    (:attr:`~guardrl.runtime.config.GuardConfig.corner_clearance`); 0 (off) for a decider
+    without a guard config."""
+    config = getattr(guard, "config", None)
+    return float(getattr(config, "corner_clearance", 0.0) or 0.0)
+
+
+def imminent_view(geometry: Geometry, lookahead: float, corner: float = 0.0) -> Geometry:
     """The geometry the guard reads with the imminent-obstacle view of look-ahead τ.
 
     The thesis's geometry describes the nearest obstacle (Sec. 4.2). Sliding along one wall
@@ -72,9 +80,26 @@ def imminent_view(geometry: Geometry, lookahead: float) -> Geometry:
     d_ahead − τ·v_ahead < d_obs − τ·max(v_app, 0), i.e. the agent reaches it first on a
     τ-second look-ahead, ĝ and v_app are that obstacle's; the clearance stays d_obs (the
     nearest), so the features read the closer distance and every label and metric stays the
-    nearest obstacle's. τ = 0, or nothing ahead: ``geometry`` itself."""
+    nearest obstacle's. τ = 0, or nothing ahead: ``geometry`` itself.
+
+    ``corner`` > 0 (with τ > 0) reads a corner as one obstacle: where the obstacle ahead is
+    itself within ``corner`` (d_ahead < corner), ĝ is the normalised sum of the nearest and
+    the ahead obstacle's ĝ and v_app = vᵀ(−ĝ) the approach along it, whichever of the two
+    the look-ahead rule would pick. Without it the view can switch between a corner's two
+    walls at every step, and so can the Recovery action that reads it
+    (``docs/robustness.md#corner-view``)."""
     ahead = getattr(geometry, "ahead", None)  # a duck-typed geometry may have none
-    if lookahead <= 0.0 or ahead is None or ahead.approach_speed <= geometry.approach_speed:
+    if lookahead <= 0.0 or ahead is None:
+        return geometry
+    if ahead.clearance < corner:
+        away = np.asarray(geometry.away, dtype=np.float64) + ahead.away
+        norm = math.hypot(*away)
+        if norm > 1e-9:
+            away = away / norm
+            approach = -float(np.asarray(geometry.velocity, dtype=np.float64) @ away)
+            return dataclasses.replace(geometry, away=away, approach_speed=approach,
+                                       ahead=None)
+    if ahead.approach_speed <= geometry.approach_speed:
         return geometry
     if ahead.clearance - lookahead * ahead.approach_speed >= \
             geometry.clearance - lookahead * max(geometry.approach_speed, 0.0):
@@ -95,7 +120,7 @@ def guarded_step(task: Task, guard: Decider, geometry: Geometry, proposal: np.nd
     fail-safe (or raises :class:`StaleObservationError` with ``"raise"``; clearance and
     approach are then NaN), and the executed action is recorded for the forward model.
     """
-    geometry = imminent_view(geometry, lookahead_of(task, guard))
+    geometry = imminent_view(geometry, lookahead_of(task, guard), corner_of(guard))
     if sensing is not None:
         try:
             geometry, features = sensing.observe(geometry, stamp)
