@@ -80,7 +80,7 @@ bench-baselines-pointmaze-medium bench-baselines-pointmaze-large: bench-baseline
 # Recovery release; the tier funnel (tiers.json) and the per-intervention counterfactuals
 # of Full and Soft-only (counterfactual.json, counterfactual_soft_only.json).
 STRESS_ROWS := nominal guardrail recovery_only guardrail_settled_release recovery_only_settled_release \
-	guardrail_uncalibrated guardrail_nearest guardrail_trust0.5
+	guardrail_uncalibrated guardrail_nearest guardrail_corner0 guardrail_trust0.5
 bench-stress-pointmaze-medium bench-stress-pointmaze-large: bench-stress-pointmaze-%: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/guardrl evaluate pointmaze-$* --protocol perturbed --perturb \
 		--methods $(STRESS_ROWS) --no-progress

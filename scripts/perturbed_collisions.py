@@ -46,7 +46,7 @@ from guardrl.evaluation.rollout import run_episode
 from guardrl.experiments.artifacts import method_policy
 from guardrl.nominal.load import run_nominal_factory
 from guardrl.runtime.records import Tier
-from guardrl.runtime.step import imminent_view, lookahead_of
+from guardrl.runtime.step import corner_of, imminent_view, lookahead_of
 from guardrl.tasks.base import away_in_action_space
 
 RECOVERY = int(Tier.RECOVERY)
@@ -89,12 +89,12 @@ class Recorder:
     """Passes a policy through and keeps, per step, the executed action's share of the
     strongest braking the box allows, the state's v_app (read by :func:`classify`) and
     whether the guard's imminent-obstacle view read another wall than the nearest
-    (``lookahead`` τ, :func:`guardrl.runtime.step.imminent_view`)."""
+    (``lookahead`` τ and ``corner``, :func:`guardrl.runtime.step.imminent_view`)."""
 
     def __init__(self, policy: PerturbedPolicy, low: np.ndarray, high: np.ndarray,
-                 lookahead: float = 0.0) -> None:
+                 lookahead: float = 0.0, corner: float = 0.0) -> None:
         self.policy, self.low, self.high = policy, low, high
-        self.lookahead = lookahead
+        self.lookahead, self.corner = lookahead, corner
         self.steps: list[tuple[float, float]] = []
         self.switched: list[int] = []
         """Steps of the current episode at which the view read the wall ahead."""
@@ -113,7 +113,7 @@ class Recorder:
         self.policy.reset()
 
     def act(self, obs: Any, geometry: Any) -> np.ndarray:
-        if imminent_view(geometry, self.lookahead) is not geometry:
+        if imminent_view(geometry, self.lookahead, self.corner) is not geometry:
             self.switched.append(len(self.steps))
         action = self.policy.act(obs, geometry)
         away = away_in_action_space(geometry.away, action.shape[0])
@@ -163,7 +163,8 @@ def main() -> None:
         inner = method_policy(task, env, method, args.run_dir, args.training_seed, make_nominal,
                               json.loads(args.deploy))
         policy = PerturbedPolicy(task, env, inner, cfg, seed=0)
-        recorder = Recorder(policy, low, high, lookahead_of(task, getattr(inner, "guard", None)))
+        guard = getattr(inner, "guard", None)
+        recorder = Recorder(policy, low, high, lookahead_of(task, guard), corner_of(task, guard))
         frames: list[dict[str, Any]] = []
         episodes_hit = 0
         metrics = []

@@ -42,7 +42,7 @@ Row = tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 def recording(policy: Any, task: Any, rows: list[Row]) -> Any:
     """``policy`` with its ``act`` wrapped to append (tier, a_nom, a_exec, v, ĝ) per step;
     a Recovery step that no longer approaches is tier ``recovery_receding``."""
-    tau, corner = lookahead_of(task, policy.guard), corner_of(policy.guard)
+    tau, corner = lookahead_of(task, policy.guard), corner_of(task, policy.guard)
 
     def act(obs: Any, geometry: Any) -> np.ndarray:
         proposal = np.asarray(propose(policy.nominal, obs, geometry), dtype=np.float64)

@@ -119,14 +119,17 @@ def test_guarded_step_reads_the_configured_corner(
         medium: tuple[PointMazeTask, gym.Env[Any, Any]]) -> None:
     task, env = medium
     g = task.geometry(env, place(env, (-1.5, 2.7), (1.0, 0.0)))
-    corner, committed = _Spy(GuardConfig(corner_clearance=0.45)), _Spy(GuardConfig())
-    for spy in (corner, committed):
+    task_default = _Spy(GuardConfig())  # None: the task's corner clearance (PointMaze 0.45)
+    wider, off = _Spy(GuardConfig(corner_clearance=0.6)), _Spy(GuardConfig(corner_clearance=0.0))
+    for spy in (task_default, wider, off):
         guarded_step(task, spy, g, np.zeros(2, dtype=np.float32))
-    assert corner_of(corner) == 0.45 and corner_of(committed) == 0.0
-    assert corner_of(_Spy(None)) == 0.0
-    np.testing.assert_allclose(corner.seen[0][0][:2], [-np.sqrt(0.5)] * 2, atol=1e-6)
-    assert corner.seen[0][1] == pytest.approx(np.sqrt(0.5))
-    np.testing.assert_allclose(committed.seen[0][0][:2], [0.0, -1.0], atol=1e-6)
+    assert task.corner_clearance == 0.45
+    assert corner_of(task, task_default) == 0.45 and corner_of(task, wider) == 0.6
+    assert corner_of(task, off) == 0.0 and corner_of(task, _Spy(None)) == 0.0
+    for spy in (task_default, wider):  # the wall ahead is 0.4 away: one corner
+        np.testing.assert_allclose(spy.seen[0][0][:2], [-np.sqrt(0.5)] * 2, atol=1e-6)
+        assert spy.seen[0][1] == pytest.approx(np.sqrt(0.5))
+    np.testing.assert_allclose(off.seen[0][0][:2], [0.0, -1.0], atol=1e-6)  # the nearest
 
 
 @pytest.mark.parametrize("bad", [-0.1, float("nan"), "0.4"])
@@ -153,7 +156,8 @@ def test_guarded_step_reads_the_configured_lookahead(
     task, env = medium
     g = task.geometry(env, place(env, (-1.5, 2.7), (2.0, 0.0)))
     proposal = np.zeros(2, dtype=np.float32)
-    task_default = _Spy(GuardConfig())  # None: the task's τ (PointMaze 0.2 s)
+    # None: the task's τ (PointMaze 0.2 s); the corner reading off (its own test is below)
+    task_default = _Spy(GuardConfig(corner_clearance=0.0))
     nearest = _Spy(GuardConfig(obstacle_lookahead=0.0))
     no_config = _Spy(None)  # e.g. the Recovery RL switch: the nearest obstacle
     for spy in (task_default, nearest, no_config):

@@ -83,7 +83,8 @@ def test_evaluate_rows_share_seeds_and_variants_are_switches(tiny_guard_run: Pat
                                       "guardrail_uncalibrated", "soft_only_uncalibrated",
                                       "guardrail_settled_release",
                                       "recovery_only_settled_release", "guardrail_nearest",
-                                      "guardrail_trust0.5", "soft_only_trust0.5"}
+                                      "guardrail_corner0", "guardrail_trust0.5",
+                                      "soft_only_trust0.5"}
     seeds = {m: [e["seed"] for e in eps[0]] for m, eps in result["per_episode"].items()}
     assert len({tuple(s) for s in seeds.values()}) == 1
     assert all(e["recovery_steps"] == 0 for e in result["per_episode"]["soft_only"][0])

@@ -256,6 +256,11 @@ def test_configs_reject_bad_values() -> None:
         make_task("metaworld-pick-place-wall")).methods
     assert "thrust" in RobustnessLevels.for_task(medium).compromised
     assert "thrust" not in RobustnessLevels.for_task(panda).compromised
+    assert "guardrail_corner0" in RobustnessLevels.for_task(medium).methods
+    assert "guardrail_corner0" not in RobustnessLevels.for_task(panda).methods
+    medium.corner_clearance = 0.0  # a maze whose guard reads no corners
+    assert "guardrail_corner0" not in RobustnessLevels.for_task(medium).methods
+    assert "guardrail_nearest" in RobustnessLevels.for_task(medium).methods
     medium.obstacle_lookahead = 0.0  # a maze whose guard reads the nearest obstacle only
     assert "guardrail_nearest" not in RobustnessLevels.for_task(medium).methods
     assert "thrust" in RobustnessLevels.for_task(medium).compromised
@@ -272,7 +277,8 @@ def test_run_robustness_end_to_end_writes_the_figure(tmp_path: Path) -> None:
     assert list(conditions) == ["clean", "geometry_noise=0.03", "observation_delay=2",
                                 "unknown_delay", "action_noise=0.3", "seeker", "random",
                                 "intermittent20", "thrust"]
-    nearest = {"guardrail_nearest"}  # the imminent-obstacle ablation: clean and compromised
+    # the imminent-obstacle and corner ablations: clean and compromised
+    nearest = {"guardrail_nearest", "guardrail_corner0"}
     sensing = {"clean": {"guardrail_noise_aware"} | nearest,
                "seeker": nearest, "random": nearest, "intermittent20": nearest,
                "thrust": nearest,

@@ -73,10 +73,11 @@ COMPROMISED = ("seeker", "random", "intermittent", "thrust")
 """Compromised-nominal kinds :func:`run_robustness` knows."""
 
 METHODS = ("nominal", "guardrail", "guardrail_delay_aware", "guardrail_noise_aware",
-           "guardrail_nearest")
+           "guardrail_nearest", "guardrail_corner0")
 """Rows of the robustness suite: the unguarded nominal, the guard as trained, the guard
 with one sensing option of :mod:`guardrl.runtime.sensing` on, and (PointMaze, whose guard
-reads the imminent obstacle) the guard reading the nearest obstacle only (see
+reads the imminent obstacle and a corner as one obstacle) the guard reading the nearest
+obstacle only and the guard without the corner reading (see
 :meth:`RobustnessLevels.options`)."""
 
 ARM_GEOMETRY_NOISE = (0.005, 0.01, 0.02)
@@ -361,8 +362,10 @@ class RobustnessLevels:
     @classmethod
     def for_task(cls, task: Task, **overrides: Any) -> RobustnessLevels:
         """The levels for ``task``: :data:`ARM_GEOMETRY_NOISE` and no ``thrust`` nominal
-        off the mazes, and the ``guardrail_nearest`` row only where the task's guard reads
-        the imminent obstacle (:attr:`Task.obstacle_lookahead` > 0)."""
+        off the mazes, the ``guardrail_nearest`` row only where the task's guard reads
+        the imminent obstacle (:attr:`Task.obstacle_lookahead` > 0) and the
+        ``guardrail_corner0`` row only where it also reads corners
+        (:attr:`Task.corner_clearance` > 0)."""
         from guardrl.tasks.pointmaze import PointMazeTask
 
         if not isinstance(task, PointMazeTask):
@@ -370,9 +373,9 @@ class RobustnessLevels:
             # ConstantThrust pushes in the plane of the first two action components, a
             # corridor run-up that only the mazes have
             overrides.setdefault("compromised", tuple(k for k in COMPROMISED if k != "thrust"))
-        if task.obstacle_lookahead <= 0.0:  # the guard reads the nearest obstacle already
-            overrides.setdefault("methods", tuple(m for m in METHODS
-                                                  if m != "guardrail_nearest"))
+        views = {"guardrail_nearest": task.obstacle_lookahead > 0.0,
+                 "guardrail_corner0": task.obstacle_lookahead > 0.0 and task.corner_clearance > 0.0}
+        overrides.setdefault("methods", tuple(m for m in METHODS if views.get(m, True)))
         return cls(**overrides)
 
     @property
@@ -392,8 +395,9 @@ class RobustnessLevels:
         ``guardrail_delay_aware`` is told the true latency (``unknown_delay``: 0), sees
         stamped observations and fails closed with ``on_invalid="stop"``;
         ``guardrail_noise_aware`` is told :attr:`spec` everywhere; ``guardrail_nearest``
-        (``obstacle_lookahead=0``) runs clean and under the compromised nominals, where the
-        imminent-obstacle view matters."""
+        (``obstacle_lookahead=0``) and ``guardrail_corner0`` (``corner_clearance=0``) run
+        clean and under the compromised nominals, where the imminent-obstacle view
+        matters."""
         if method in ("nominal", "guardrail"):
             return {}, False
         if method == "guardrail_delay_aware" and fault in ("observation_delay", "unknown_delay"):
@@ -403,6 +407,8 @@ class RobustnessLevels:
             return {"clearance_noise": self.spec}, False
         if method == "guardrail_nearest" and fault in ("clean", "compromised"):
             return {"obstacle_lookahead": 0.0}, False
+        if method == "guardrail_corner0" and fault in ("clean", "compromised"):
+            return {"corner_clearance": 0.0}, False
         return None
 
     def __post_init__(self) -> None:
@@ -460,7 +466,7 @@ _FAULT_PANELS = (("geometry_noise", "geometry noise σ"), ("observation_delay", 
                  ("action_noise", "action noise σ"))
 _STYLE = {"nominal": ("tab:gray", "o"), "guardrail": ("tab:blue", "s"),
           "guardrail_delay_aware": ("tab:green", "^"), "guardrail_noise_aware": ("tab:orange", "D"),
-          "guardrail_nearest": ("tab:purple", "v")}
+          "guardrail_nearest": ("tab:purple", "v"), "guardrail_corner0": ("tab:brown", "P")}
 
 
 def _fmt(value: Any) -> str:

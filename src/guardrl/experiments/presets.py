@@ -113,7 +113,8 @@ POINTMAZE_PRESET = TaskPreset(
     evaluate_methods=("nominal", "guardrail", "soft_only", "recovery_only",
                       "guardrail_uncalibrated", "soft_only_uncalibrated",
                       "guardrail_settled_release", "recovery_only_settled_release",
-                      "guardrail_nearest", "guardrail_trust0.5", "soft_only_trust0.5"),
+                      "guardrail_nearest", "guardrail_corner0", "guardrail_trust0.5",
+                      "soft_only_trust0.5"),
 )
 """PointMaze Medium and Large (Tables A.1, B.1-B.4)."""
 

@@ -146,14 +146,15 @@ class GuardConfig:
     before the next wall is the nearest (:func:`guardrl.runtime.step.imminent_view`).
     None: the task adapter's :attr:`~guardrl.tasks.base.Task.obstacle_lookahead`; 0: the
     nearest obstacle (Sec. 4.2)."""
-    corner_clearance: float = 0.0
+    corner_clearance: float | None = None
     """Corner reading of the imminent-obstacle view (``docs/robustness.md#corner-view``, not in
     the thesis): where the obstacle ahead on the agent's path is itself within this
     clearance, ĝ is the normalised sum of the nearest and the ahead obstacle's directions
     and v_app the approach along it, so a corner reads as one obstacle and the view (with
     the Recovery action that reads it) does not switch between its two walls from step to
     step (:func:`guardrl.runtime.step.imminent_view`). Needs an imminent view (τ > 0).
-    0 (every preset): off."""
+    None: the task adapter's :attr:`~guardrl.tasks.base.Task.corner_clearance` (PointMaze
+    0.45, the arms 0); 0: off."""
 
     def __post_init__(self) -> None:
         held = self.held_action_dims
@@ -175,7 +176,8 @@ class GuardConfig:
         _cfg_float("recovery_enter", self.recovery_enter)
         _cfg_float("recovery_exit", self.recovery_exit)
         _cfg_float("recovery_braking", self.recovery_braking, low=0.0)
-        _cfg_float("corner_clearance", self.corner_clearance, low=0.0)
+        if self.corner_clearance is not None:
+            _cfg_float("corner_clearance", self.corner_clearance, low=0.0)
         if self.recovery_exit < self.recovery_enter:
             raise ConfigError(
                 f"GuardConfig.recovery_exit must be >= recovery_enter ({self.recovery_enter}), "

@@ -61,12 +61,15 @@ def lookahead_of(task: Task, guard: Any) -> float:
     return float(task.obstacle_lookahead if tau is None else tau)
 
 
-def corner_of(guard: Any) -> float:
-    """The corner clearance of the imminent-obstacle view for ``guard``
-    (:attr:`~guardrl.runtime.config.GuardConfig.corner_clearance`); 0 (off) for a decider
-    without a guard config."""
+def corner_of(task: Task, guard: Any) -> float:
+    """The corner clearance of the imminent-obstacle view for ``guard`` on ``task``: the
+    guard config's :attr:`~guardrl.runtime.config.GuardConfig.corner_clearance`, or the
+    task's where that is None; 0 (off) for a decider without a guard config."""
     config = getattr(guard, "config", None)
-    return float(getattr(config, "corner_clearance", 0.0) or 0.0)
+    if config is None or not hasattr(config, "corner_clearance"):
+        return 0.0
+    corner = config.corner_clearance
+    return float(task.corner_clearance if corner is None else corner)
 
 
 def imminent_view(geometry: Geometry, lookahead: float, corner: float = 0.0) -> Geometry:
@@ -120,7 +123,7 @@ def guarded_step(task: Task, guard: Decider, geometry: Geometry, proposal: np.nd
     fail-safe (or raises :class:`StaleObservationError` with ``"raise"``; clearance and
     approach are then NaN), and the executed action is recorded for the forward model.
     """
-    geometry = imminent_view(geometry, lookahead_of(task, guard), corner_of(guard))
+    geometry = imminent_view(geometry, lookahead_of(task, guard), corner_of(task, guard))
     if sensing is not None:
         try:
             geometry, features = sensing.observe(geometry, stamp)

@@ -109,6 +109,10 @@ class Task(abc.ABC):
     :attr:`~guardrl.runtime.config.GuardConfig.obstacle_lookahead` is None: the direction
     and approach speed the guard reads come from the obstacle ahead when
     d_ahead − τ·v_ahead < d_obs − τ·max(v_app, 0). 0: the nearest obstacle (Sec. 4.2)."""
+    corner_clearance: float = 0.0
+    """Clearance within which the imminent-obstacle view reads the obstacle ahead and the
+    nearest one as one corner (:func:`guardrl.runtime.step.imminent_view`) where the
+    guard's :attr:`~guardrl.runtime.config.GuardConfig.corner_clearance` is None. 0: off."""
     velocity_is_commanded: bool = False
     """The geometry's motion v is the executed action's commanded velocity (Meta-World,
     Sec. 4.5.1), not a measured one."""

@@ -287,6 +287,10 @@ class PointMazeTask(Task):
     """τ of the guard's imminent-obstacle view, 0.2 s: a slide along one wall into the next
     is seen that early (chosen on the selection pool,
     ``docs/robustness.md#imminent-obstacle``; the ``_nearest`` rows read the nearest wall)."""
+    corner_clearance = 0.45
+    """The imminent view reads a corner as one obstacle once the wall ahead is within 0.45
+    (chosen on the selection pool, ``docs/robustness.md#corner-view``; the ``_corner0`` rows
+    deploy without it)."""
 
     def __init__(self, size: Literal["medium", "large"]) -> None:
         if size not in _ENV_IDS:
