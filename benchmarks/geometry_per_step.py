@@ -3,7 +3,8 @@
 Times, on states of real nominal rollouts (one thread): the nearest-wall query
 (``WallBoxes.nearest``), the first wall on the velocity ray (``WallBoxes.first_hit``, the
 imminent-obstacle view's input), the whole ``PointMazeTask.geometry`` and
-``imminent_view``. Prints the median and p99 in microseconds per call::
+``imminent_view`` (with the task's look-ahead and corner clearance). Prints the median
+and p99 in microseconds per call::
 
     OMP_NUM_THREADS=1 python benchmarks/geometry_per_step.py pointmaze-large
 """
@@ -63,7 +64,8 @@ def main() -> None:
         "first_hit": _time(walls.first_hit, rays, args.repeats),
         "geometry": _time(lambda o: task.geometry(env, o), [(o,) for o in observations],
                           args.repeats),
-        "imminent_view": _time(imminent_view, [(g, task.obstacle_lookahead) for g in geometries],
+        "imminent_view": _time(imminent_view, [(g, task.obstacle_lookahead,
+                                                task.corner_clearance) for g in geometries],
                                args.repeats),
         "with_ahead": sum(g.ahead is not None for g in geometries) / len(geometries),
     }
