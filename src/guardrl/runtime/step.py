@@ -49,27 +49,27 @@ class GuardedStep(NamedTuple):
     any sensing estimate)."""
 
 
+def _view_setting(task: Task, guard: Any, name: str) -> float:
+    """The guard config's imminent-view field ``name``, or the task's attribute of the same
+    name where that is None; 0 (off) for a decider without a guard config or the field."""
+    config = getattr(guard, "config", None)
+    value = getattr(config, name, 0.0) if config is not None else 0.0
+    return float(getattr(task, name) if value is None else value)
+
+
 def lookahead_of(task: Task, guard: Any) -> float:
     """τ of the imminent-obstacle view for ``guard`` on ``task``: the guard config's
     :attr:`~guardrl.runtime.config.GuardConfig.obstacle_lookahead`, or the task's where that
     is None; 0 for a decider without a guard config (the Recovery RL baseline reads the
     nearest obstacle, as its paper does)."""
-    config = getattr(guard, "config", None)
-    if config is None or not hasattr(config, "obstacle_lookahead"):
-        return 0.0
-    tau = config.obstacle_lookahead
-    return float(task.obstacle_lookahead if tau is None else tau)
+    return _view_setting(task, guard, "obstacle_lookahead")
 
 
 def corner_of(task: Task, guard: Any) -> float:
     """The corner clearance of the imminent-obstacle view for ``guard`` on ``task``: the
     guard config's :attr:`~guardrl.runtime.config.GuardConfig.corner_clearance`, or the
     task's where that is None; 0 (off) for a decider without a guard config."""
-    config = getattr(guard, "config", None)
-    if config is None or not hasattr(config, "corner_clearance"):
-        return 0.0
-    corner = config.corner_clearance
-    return float(task.corner_clearance if corner is None else corner)
+    return _view_setting(task, guard, "corner_clearance")
 
 
 def imminent_view(geometry: Geometry, lookahead: float, corner: float = 0.0) -> Geometry:
