@@ -8,7 +8,8 @@ STAMP := $(VENV)/.installed
 .PHONY: test test-all check-wheel demo lint venv clean bench-alloc bench-latency bench-robustness-recovery-scale2 bench-pointmaze bench-pointmaze-medium bench-pointmaze-large \
 	bench-guard-pointmaze-medium bench-guard-pointmaze-large \
 	bench-baselines-pointmaze-medium bench-baselines-pointmaze-large \
-	bench-stress-pointmaze-medium bench-stress-pointmaze-large bench-metaworld bench-panda bench-panda-variants
+	bench-stress-pointmaze-medium bench-stress-pointmaze-large bench-unseen-pointmaze-medium bench-unseen-pointmaze-large \
+	bench-metaworld bench-panda bench-panda-variants
 
 venv: $(STAMP)
 
@@ -90,6 +91,27 @@ bench-stress-pointmaze-medium bench-stress-pointmaze-large: bench-stress-pointma
 	OMP_NUM_THREADS=1 $(BIN)/guardrl counterfactual pointmaze-$* --training-seeds 0 1 2 --no-progress
 	OMP_NUM_THREADS=1 $(BIN)/guardrl counterfactual pointmaze-$* --training-seeds 0 1 2 \
 		--method soft_only --no-progress
+
+# Zero-shot in front of nominals the guard was not trained with (docs/results/pointmaze.md#unseen-nominals),
+# after bench-guard-*: four BC nominals trained from fresh demonstrations (seeds 1 and 2 of the
+# preset recipe; seed 3 from clean demonstrations only, no execution noise; seed 4 from 30
+# demonstrations and 10 epochs, a weaker imitator), each behind the
+# run's guards (GUARD_RUN, % = medium or large) with the Nominal / Full / Soft-only / Recovery-only
+# rows on the usual held-out episodes -> results/TASK/unseen_<name>.json, then a summary
+# (results/unseen_nominals.md + .png).
+GUARD_RUN ?= runs/pointmaze-%
+UNSEEN_NOMINALS := "bc1 --bc.seed 1" "bc2 --bc.seed 2" "bc3clean --bc.seed 3 --bc.noisy-fraction 0" \
+	"bc4small --bc.seed 4 --bc.demo-episodes 30 --bc.epochs 10"
+bench-unseen-pointmaze-medium bench-unseen-pointmaze-large: bench-unseen-pointmaze-%: $(STAMP)
+	for spec in $(UNSEEN_NOMINALS); do set -- $$spec; name=$$1; shift; \
+		rd=runs/unseen/pointmaze-$*-$$name; mkdir -p runs/unseen/nominals/pointmaze-$* && \
+		OMP_NUM_THREADS=1 $(BIN)/guardrl train-nominal pointmaze-$* --run-dir $$rd --eval-episodes 0 \
+			--results-dir None --no-progress "$$@" && \
+		cp $$rd/nominal/actor.pt runs/unseen/nominals/pointmaze-$*/$$name.pt && \
+		OMP_NUM_THREADS=1 $(BIN)/guardrl evaluate pointmaze-$* --run-dir $(subst %,$*,$(GUARD_RUN)) \
+			--nominal runs/unseen/nominals/pointmaze-$*/$$name.pt --methods nominal guardrail soft_only recovery_only \
+			--protocol unseen --no-progress || exit 1; done
+	$(BIN)/python scripts/unseen_nominals_report.py
 
 # The real-time budget (docs/results/latency.md): per-decision time of the trained Medium guard on one
 # thread, per forced path (gated / no trigger / soft correction / Recovery), against the
