@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from guardrl.nominal.bc import box_bounds
-from guardrl.nominal.load import run_nominal_factory
+from guardrl.nominal.load import nominal_factory, run_nominal_factory
 from guardrl.seeds import SELECTION_SEED_BASE
 from guardrl.tasks import make_task
 from guardrl.tasks.base import Task
@@ -25,15 +25,21 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                         help="first episode seed (default: the selection pool)")
     parser.add_argument("--motion-gate", action="store_true",
                         help="gate on the motion-derived v_app only")
+    parser.add_argument("--nominal", type=Path, default=None,
+                        help="the nominal instead of RUN/nominal/actor.pt (as guardrl evaluate "
+                             "--nominal: a guardrl checkpoint or an SB3 zip)")
 
 
 def open_run(args: argparse.Namespace) -> tuple[Task, Any, np.ndarray, np.ndarray, Any]:
     """(task, env, action low, action high, frozen nominal) of ``args.run_dir``; with
     ``--motion-gate`` the task's gate reads the motion-derived v_app alone (no
-    :meth:`Task.commanded_velocity`)."""
+    :meth:`Task.commanded_velocity`); ``--nominal PATH`` replaces the run's nominal."""
     task = make_task(args.task)
     if args.motion_gate:  # no commanded velocity: Task.gate_approach falls back to the motion
         task.commanded_velocity = lambda nominal_action: None  # type: ignore[method-assign]
     env = task.make_env()
     low, high = box_bounds(env)
-    return task, env, low, high, run_nominal_factory(task, args.run_dir)(env)
+    path = getattr(args, "nominal", None)
+    factory = (run_nominal_factory(task, args.run_dir) if path is None
+               else nominal_factory(task, path))
+    return task, env, low, high, factory(env)

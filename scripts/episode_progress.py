@@ -23,7 +23,7 @@ import numpy as np
 
 from guardrl.evaluation.rollout import run_episode
 from guardrl.experiments.artifacts import method_policy
-from guardrl.nominal.load import run_nominal_factory
+from guardrl.nominal.load import nominal_factory, run_nominal_factory
 from guardrl.runtime.records import Tier
 from guardrl.tasks import make_task
 
@@ -38,10 +38,14 @@ def main() -> None:
     parser.add_argument("--training-seed", type=int, default=0)
     parser.add_argument("--methods", nargs="+", default=["nominal", "guardrail"])
     parser.add_argument("--every", type=int, default=50, help="steps between samples")
+    parser.add_argument("--nominal", type=Path, default=None,
+                        help="the nominal of every row instead of RUN/nominal/actor.pt "
+                             "(as guardrl evaluate --nominal)")
     args = parser.parse_args()
     task = make_task(args.task)
     env = task.make_env()
-    make_nominal = run_nominal_factory(task, args.run_dir)
+    make_nominal = (run_nominal_factory(task, args.run_dir) if args.nominal is None
+                    else nominal_factory(task, args.nominal))
     runs: dict[str, dict[int, tuple[bool, int, float]]] = {}
     for method in args.methods:
         policy = method_policy(task, env, method, args.run_dir, args.training_seed, make_nominal)
