@@ -90,7 +90,8 @@ def main() -> None:
             "seed": seed, "summary": True, "steps": steps, "success": success, "soft": soft,
             "soft_progress_change": round(float(np.mean(progress)), 3) if progress else None}
         if window:
-            summary["window_distance"] = round(float(np.linalg.norm(window[-1][0] - window[0][0])), 3)
+            covered = np.linalg.norm(window[-1][0] - window[0][0])
+            summary["window_distance"] = round(float(covered), 3)
             summary["mean_nominal"] = _round(np.mean([w[1] for w in window], axis=0))
             summary["mean_executed"] = _round(np.mean([w[2] for w in window], axis=0))
         print(json.dumps(summary))  # noqa: T201

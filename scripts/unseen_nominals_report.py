@@ -35,34 +35,44 @@ def load(results: Path, task: str) -> list[tuple[str, dict]]:
 def lost_episodes(result: dict, method: str) -> str:
     """Evaluation seeds that ``method`` fails, with the training seeds on which it does."""
     lost: dict[int, list[int]] = {}
-    for training_seed, episodes in zip(result["training_seeds"], result["per_episode"][method]):
+    per_seed = zip(result["training_seeds"], result["per_episode"][method], strict=False)
+    for training_seed, episodes in per_seed:
         for episode in episodes:
             if not episode["task_success"]:
                 lost.setdefault(episode["seed"], []).append(training_seed)
     return ", ".join(f"{seed}: {'/'.join(map(str, seeds))}" for seed, seeds in sorted(lost.items()))
 
 
+HEADER = ("| Nominal | Nominal: collision / success / steps "
+          "| Soft-only: collision (× nominal) / success "
+          "| Full: collision / success / steps (× nominal) "
+          "| Full: soft accepted / Recovery steps per ep "
+          "| Recovery-only: collision / Recovery steps | Full Recovery / Recovery-only |")
+
+
+def row(label: str, m: dict[str, dict[str, float]]) -> str:
+    """One table line from a result's ``methods``."""
+    nom, soft, full, rec = (m[r] for r in ("nominal", "soft_only", "guardrail", "recovery_only"))
+    nan = float("nan")
+    soft_ratio = soft["collision_rate"] / nom["collision_rate"] if nom["collision_rate"] else nan
+    rec_ratio = full["recovery_steps"] / rec["recovery_steps"] if rec["recovery_steps"] else nan
+    cells = [
+        label,
+        f"{nom['collision_rate']:.3f} / {nom['task_success']:.3f} / {nom['mean_steps']:.1f}",
+        f"{soft['collision_rate']:.3f} ({soft_ratio:.2f}×) / {soft['task_success']:.3f}",
+        f"{full['collision_rate']:.3f} / {full['task_success']:.3f} / {full['mean_steps']:.1f} "
+        f"({full['mean_steps'] / nom['mean_steps']:.3f}×)",
+        f"{full['soft_accepted']:.1f} / {full['recovery_steps']:.2f}",
+        f"{rec['collision_rate']:.3f} / {rec['recovery_steps']:.2f}",
+        f"{rec_ratio:.2f}×",
+    ]
+    return "| " + " | ".join(cells) + " |"
+
+
 def table(task: str, entries: list[tuple[str, dict]]) -> list[str]:
-    lines = [f"### {task}", "",
-             "| Nominal | Nominal: collision / success / steps | Soft-only: collision (× nominal) / success "
-             "| Full: collision / success / steps (× nominal) | Full: soft accepted / Recovery steps per ep "
-             "| Recovery-only: collision / Recovery steps | Full Recovery / Recovery-only |",
-             "|---|---|---|---|---|---|---|"]
-    for label, result in entries:
-        m = result["methods"]
-        if not all(r in m for r in ROWS):
-            continue
-        nom, soft, full, rec = (m[r] for r in ("nominal", "soft_only", "guardrail", "recovery_only"))
-        ratio = soft["collision_rate"] / nom["collision_rate"] if nom["collision_rate"] else float("nan")
-        rec_ratio = (full["recovery_steps"] / rec["recovery_steps"]
-                     if rec["recovery_steps"] else float("nan"))
-        lines.append(
-            f"| {label} | {nom['collision_rate']:.3f} / {nom['task_success']:.3f} / {nom['mean_steps']:.1f} "
-            f"| {soft['collision_rate']:.3f} ({ratio:.2f}×) / {soft['task_success']:.3f} "
-            f"| {full['collision_rate']:.3f} / {full['task_success']:.3f} / {full['mean_steps']:.1f} "
-            f"({full['mean_steps'] / nom['mean_steps']:.3f}×) "
-            f"| {full['soft_accepted']:.1f} / {full['recovery_steps']:.2f} "
-            f"| {rec['collision_rate']:.3f} / {rec['recovery_steps']:.2f} | {rec_ratio:.2f}× |")
+    lines = [f"### {task}", "", HEADER, "|---|---|---|---|---|---|---|"]
+    lines += [row(label, result["methods"]) for label, result in entries
+              if all(r in result["methods"] for r in ROWS)]
     return lines
 
 
@@ -106,8 +116,8 @@ def main() -> None:
     if not data:
         raise SystemExit(f"unseen_nominals_report: no unseen_*.json under {args.results}/pointmaze-*/")
     lines = ["# The guard in front of nominals it was not trained with", "",
-             "Each row: 3 training seeds of the run's guard × the same 100 held-out episodes "
-             "(mean over seeds). Commands: the `command` field of each file.", ""]
+             "Each row: 3 training seeds of the run's guard × the same 100 held-out "
+             "episodes (mean over seeds). Commands: the `command` field of each file.", ""]
     for task, entries in data.items():
         lines += table(task, entries) + [""]
         for label, result in entries:
