@@ -114,7 +114,8 @@ def main() -> None:
     data = {task: entries for task, entries in data.items()
             if any(label != "trained with (guardrail.json)" for label, _ in entries)}
     if not data:
-        raise SystemExit(f"unseen_nominals_report: no unseen_*.json under {args.results}/pointmaze-*/")
+        raise SystemExit("unseen_nominals_report: no unseen_*.json under "
+                         f"{args.results}/pointmaze-*/")
     lines = ["# The guard in front of nominals it was not trained with", "",
              "Each row: 3 training seeds of the run's guard × the same 100 held-out "
              "episodes (mean over seeds). Commands: the `command` field of each file.", ""]
