@@ -10,7 +10,8 @@ where the nominal alone gets through, e.g. behind a weaker nominal::
 One JSON line per decision in ``--window FIRST LAST`` of each episode, then a summary per
 episode: steps, success, the soft corrections by why they ran (a trigger C1-C3 fired, or
 the Recovery hand-over forced them), their mean change of the action along the nominal's
-own direction (negative: they take thrust off the nominal's progress), the distance
+own direction (negative: they take thrust off the nominal's progress) and the nominal's
+mean ||a_nom|| there, the distance
 covered in the window and the mean executed action against the mean nominal one there.
 """
 
@@ -54,6 +55,7 @@ def main() -> None:
         window: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         soft = {"triggered": 0, "hand-over": 0}  # why each soft correction ran
         progress: list[float] = []  # a_exec - a_nom along the nominal's own direction
+        thrust: list[float] = []  # ||a_nom|| where soft correction ran
         for t in range(task.max_episode_steps):
             proposal = propose(nominal, obs, geometry)
             action, d, _, approach, _ = guarded_step(task, guard, geometry, proposal)
@@ -61,6 +63,7 @@ def main() -> None:
                 soft["triggered" if any(d.triggers) else "hand-over"] += 1
                 direction = np.asarray(proposal, dtype=np.float64)
                 norm = float(np.linalg.norm(direction))
+                thrust.append(norm)
                 if norm > 0.0:
                     progress.append(float((np.asarray(action) - direction) @ direction) / norm)
             if first <= t <= last:
@@ -88,7 +91,8 @@ def main() -> None:
                 break
         summary: dict[str, object] = {
             "seed": seed, "summary": True, "steps": steps, "success": success, "soft": soft,
-            "soft_progress_change": round(float(np.mean(progress)), 3) if progress else None}
+            "soft_progress_change": round(float(np.mean(progress)), 3) if progress else None,
+            "soft_nominal_norm": round(float(np.mean(thrust)), 3) if thrust else None}
         if window:
             covered = np.linalg.norm(window[-1][0] - window[0][0])
             summary["window_distance"] = round(float(covered), 3)

@@ -47,7 +47,7 @@ HEADER = ("| Nominal | Nominal: collision / success / steps "
           "| Soft-only: collision (× nominal) / success "
           "| Full: collision / success / steps (× nominal) "
           "| Full: soft accepted / Recovery steps per ep "
-          "| Recovery-only: collision / Recovery steps | Full Recovery / Recovery-only |")
+          "| Recovery-only: collision / success / Recovery steps | Full Recovery / Recovery-only |")
 
 
 def row(label: str, m: dict[str, dict[str, float]]) -> str:
@@ -63,7 +63,7 @@ def row(label: str, m: dict[str, dict[str, float]]) -> str:
         f"{full['collision_rate']:.3f} / {full['task_success']:.3f} / {full['mean_steps']:.1f} "
         f"({full['mean_steps'] / nom['mean_steps']:.3f}×)",
         f"{full['soft_accepted']:.1f} / {full['recovery_steps']:.2f}",
-        f"{rec['collision_rate']:.3f} / {rec['recovery_steps']:.2f}",
+        f"{rec['collision_rate']:.3f} / {rec['task_success']:.3f} / {rec['recovery_steps']:.2f}",
         f"{rec_ratio:.2f}×",
     ]
     return "| " + " | ".join(cells) + " |"
@@ -94,7 +94,11 @@ def figure(data: dict[str, list[tuple[str, dict]]], out: Path) -> None:
                 errors = [r["methods"][method].get(f"{metric}_std", 0.0) for _, r in entries]
                 ax.bar(x + (k - 1.5) * width, values, width, yerr=errors, label=LABELS[method])
             ax.set_xticks(x, names)
-            ax.set_ylim(0, 1.05)
+            if metric == "task_success":  # zoom on the spread; the rates are all near 1
+                lowest = min(r["methods"][k][metric] for _, r in entries for k in ROWS)
+                ax.set_ylim(max(0.0, lowest - 0.05), 1.01)
+            else:
+                ax.set_ylim(0, 1.05)
             ax.set_ylabel(metric.replace("_", " "))
             if row == 0:
                 ax.set_title(f"{task}: the guard in front of other nominals")
