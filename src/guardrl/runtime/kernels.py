@@ -27,6 +27,10 @@ from numba import njit
 __all__ = ["forward_rows", "soft_correct_rows"]
 
 _F32 = np.float32
+_SMALL_ROWS = 12
+"""Up to this many actions, :func:`_forward_split` computes layer 1 with a loop over the
+nonzero inputs instead of a BLAS product: for the n_refine points of the descent a BLAS
+call on a few rows costs more than the arithmetic (``benchmarks/soft_path_parts.py``)."""
 
 
 @njit(cache=True, nogil=True)
@@ -99,10 +103,14 @@ def _prepare_state(phi: Any, nom: Any, radius: float, wt: Any, wb: Any,  # pragm
     pre-activation is then ``u + [h_B(d), d] · W`` where ``u`` folds in the affine units at
     a_nom and the bias, and ``W`` stacks the boundary units' rows of layer 1 over ``V``,
     the affine units' action weights pushed through layer 1. ``st`` = (z0 (2, w0),
-    zb (2, w0), w0b (2, A, w0), wcat (2, w0 + A, w1), u (2, w1), lhs (2, 1 + A, w0),
+    zb (2, w0), w0b (2, A, w0), wcat (2, w0 + A, w1), u (2, w1),
     tmp (2, 1 + A, w1), nb (2,)).
+
+    The affine units' product with layer 1 is accumulated unit by unit, over those units
+    only: one BLAS call on a (1 + A)-row matrix cost more than the loop (most of a state's
+    preparation) and multiplied every zero row of the units that are not affine.
     """
-    z0, zb, w0b, wcat, u, lhs, tmp, nb = st
+    z0, zb, w0b, wcat, u, tmp, nb = st
     f_dim, a_dim = phi.shape[0], nom.shape[0]
     reach = radius * (1.0 + 1e-4) + 1e-7  # projected points may sit a rounding outside
     for t in range(2):
@@ -119,8 +127,8 @@ def _prepare_state(phi: Any, nom: Any, radius: float, wt: Any, wb: Any,  # pragm
             p = nom[k]
             for j in range(width0):
                 zt[j] += p * w0[f_dim + k, j]
-        lt = lhs[t]
-        lt[:, :] = 0.0
+        tt = tmp[t]  # row 0: Σ_affine z_j(a_nom)·W1[j], rows 1..A: Σ_affine W0a[k, j]·W1[j]
+        tt[:, :] = 0.0
         n = 0
         for j in range(width0):
             s2 = 0.0
@@ -130,9 +138,14 @@ def _prepare_state(phi: Any, nom: Any, radius: float, wt: Any, wb: Any,  # pragm
             z = float(zt[j])
             tol = 1e-4 * (abs(z) + spread) + 1e-6  # float32 rounding of z(a) stays inside
             if z - spread > tol:  # active everywhere in the ball: affine in a
-                lt[0, j] = zt[j]
+                row1 = w1[j]
+                zj = zt[j]
+                for jj in range(width1):
+                    tt[0, jj] += zj * row1[jj]
                 for k in range(a_dim):
-                    lt[1 + k, j] = w0[f_dim + k, j]
+                    wk = w0[f_dim + k, j]
+                    for jj in range(width1):
+                        tt[1 + k, jj] += wk * row1[jj]
             elif z + spread >= -tol:  # a boundary unit
                 zb[t, n] = zt[j]
                 for k in range(a_dim):
@@ -141,13 +154,12 @@ def _prepare_state(phi: Any, nom: Any, radius: float, wt: Any, wb: Any,  # pragm
                 for jj in range(width1):
                     row[jj] = w1[j, jj]
                 n += 1
-        np.dot(lt, w1, tmp[t])  # the affine units at a_nom and their action weights
-        for jj in range(width1):
-            u[t, jj] = wb[1][t][jj] + tmp[t, 0, jj]
+        for jj in range(width1):  # the affine units at a_nom and their action weights
+            u[t, jj] = wb[1][t][jj] + tt[0, jj]
         for k in range(a_dim):
             row = wcat[t, n + k]
             for jj in range(width1):
-                row[jj] = tmp[t, 1 + k, jj]
+                row[jj] = tt[1 + k, jj]
         nb[t] = n
 
 
@@ -157,7 +169,7 @@ def _forward_split(pts: Any, n: int, nom: Any, wt: Any, wb: Any, st: Any,  # pra
     """Both members on the first ``n`` actions ``pts`` of the state :func:`_prepare_state`
     split; layer 1's output in ``acts[1][t][:n]``, the network's in ``acts[-1][t][:n]``,
     and layer 1's inputs ``[h_B, d]`` in ``xflat[t]`` as (n, nb[t] + A)."""
-    _, zb, w0b, wcat, u, _, _, nb = st
+    _, zb, w0b, wcat, u, _, nb = st
     top = len(wt) - 1
     a_dim = pts.shape[1]
     for t in range(2):
@@ -177,13 +189,31 @@ def _forward_split(pts: Any, n: int, nom: Any, wt: Any, wb: Any, st: Any,  # pra
                 if xi[q] < 0.0:
                     xi[q] = 0.0
         z = acts[1][t][:n]
-        np.dot(x, wcat[t][:cols], z)
+        wc = wcat[t]
         width1 = z.shape[1]
-        for i in range(n):
-            zi = z[i]
-            for jj in range(width1):
-                val = zi[jj] + u[t, jj]
-                zi[jj] = val if (top == 1 or val > 0.0) else np.float32(0.0)
+        if n > _SMALL_ROWS:  # the K candidates: one BLAS product, then u and the ReLU
+            np.dot(x, wc[:cols], z)
+            for i in range(n):
+                zi = z[i]
+                for jj in range(width1):
+                    val = zi[jj] + u[t, jj]
+                    zi[jj] = val if (top == 1 or val > 0.0) else np.float32(0.0)
+        else:  # the refined points: u + [h_B, d]·W by rows, skipping the zero units
+            for i in range(n):
+                zi = z[i]
+                for jj in range(width1):
+                    zi[jj] = u[t, jj]
+                xi = x[i]
+                for q in range(cols):
+                    xq = xi[q]
+                    if xq != 0.0:
+                        row = wc[q]
+                        for jj in range(width1):
+                            zi[jj] += xq * row[jj]
+                if top != 1:
+                    for jj in range(width1):
+                        if zi[jj] <= 0.0:
+                            zi[jj] = np.float32(0.0)
         h2 = z
         for l in range(2, top + 1):
             z = acts[l][t][:n]
@@ -236,7 +266,7 @@ def soft_correct_rows(phi: Any, nom: Any, hard_nom: Any, cand: Any, wt: Any, wb:
     """
     n_rows, k, a_dim = cand.shape
     top = len(wt) - 1
-    nb = st[7]
+    nb = st[6]
     w0b = st[2]
     wcat = st[3]
     score = np.empty(k, dtype=np.float32)

@@ -399,7 +399,7 @@ class NumpyTwinCritic:
                 return np.zeros(shape, dtype=_F32)
 
             state = (f32(2, w0), f32(2, w0), f32(2, a, w0), f32(2, w0 + a, w1), f32(2, w1),
-                     f32(2, 1 + a, w0), f32(2, 1 + a, w1), np.zeros(2, dtype=np.int64))
+                     f32(2, 1 + a, w1), np.zeros(2, dtype=np.int64))
             bufs = (state, f32(2, k * (w0 + a)), f32(2, k * (w0 + a)),
                     tuple(f32(2, k, o) for o in widths), tuple(f32(2, k, o) for o in widths[:-1]),
                     f32(2, k, 2), f32(2, k, a), f32(k, a))
