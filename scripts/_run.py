@@ -43,3 +43,14 @@ def open_run(args: argparse.Namespace) -> tuple[Task, Any, np.ndarray, np.ndarra
     factory = (run_nominal_factory(task, args.run_dir) if path is None
                else nominal_factory(task, path))
     return task, env, low, high, factory(env)
+
+
+def start_episode(task: Task, env: Any, guard: Any, proposer: Any, seed: int) -> tuple[Any, Any]:
+    """Reset the env to episode ``seed``, the guard and the proposer (when it has a
+    ``reset``); returns the first observation and its geometry."""
+    obs, _ = task.reset(env, seed)
+    guard.reset()
+    reset = getattr(proposer, "reset", None)
+    if callable(reset):
+        reset()
+    return obs, task.geometry(env, obs)

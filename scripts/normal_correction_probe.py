@@ -23,7 +23,7 @@ import argparse
 import json
 
 import numpy as np
-from _run import add_run_arguments, open_run
+from _run import add_run_arguments, open_run, start_episode
 
 from guardrl.evaluation.faults import CollisionSeeker, ConstantThrust
 from guardrl.experiments.artifacts import load_guard, online_dir
@@ -69,12 +69,7 @@ def main() -> None:
             totals = {"success": 0, "collided": 0, "hard_frames": 0, "steps": 0,
                       "soft": 0, "replaced": 0, "recovery": 0}
             for seed in range(args.seed_base, args.seed_base + args.episodes):
-                obs, _ = task.reset(env, seed)
-                guard.reset()
-                reset = getattr(proposer, "reset", None)
-                if callable(reset):
-                    reset()
-                geometry = task.geometry(env, obs)
+                obs, geometry = start_episode(task, env, guard, proposer, seed)
                 hard_frames, success = 0, False
                 for _ in range(task.max_episode_steps):
                     a_nom = np.asarray(propose(proposer, obs, geometry), dtype=np.float64)

@@ -21,7 +21,7 @@ import argparse
 import json
 
 import numpy as np
-from _run import add_run_arguments, open_run
+from _run import add_run_arguments, open_run, start_episode
 
 from guardrl.experiments.artifacts import load_guard, online_dir
 from guardrl.nominal import propose
@@ -45,12 +45,7 @@ def main() -> None:
                        json.loads(args.deploy))
     first, last = args.window
     for seed in range(args.seed_base, args.seed_base + args.episodes):
-        obs, _ = task.reset(env, seed)
-        guard.reset()
-        reset = getattr(nominal, "reset", None)
-        if callable(reset):
-            reset()
-        geometry = task.geometry(env, obs)
+        obs, geometry = start_episode(task, env, guard, nominal, seed)
         success, steps = False, 0
         window: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         soft = {"triggered": 0, "hand-over": 0}  # why each soft correction ran

@@ -30,7 +30,7 @@ import collections
 import json
 
 import numpy as np
-from _run import add_run_arguments, open_run
+from _run import add_run_arguments, open_run, start_episode
 
 from guardrl.evaluation.faults import CollisionSeeker, ConstantThrust
 from guardrl.experiments.artifacts import load_guard, online_dir
@@ -62,12 +62,7 @@ def main() -> None:
     into: collections.Counter[str] = collections.Counter()
     collided = 0
     for seed in range(args.seed_base, args.seed_base + args.episodes):
-        obs, _ = task.reset(env, seed)
-        guard.reset()
-        reset = getattr(nominal, "reset", None)
-        if callable(reset):
-            reset()
-        geometry = task.geometry(env, obs)
+        obs, geometry = start_episode(task, env, guard, nominal, seed)
         history: list[dict[str, object]] = []
         first = True
         for t in range(task.max_episode_steps):
