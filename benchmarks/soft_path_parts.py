@@ -26,11 +26,8 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from guardrl.evaluation import latency
-from guardrl.experiments.artifacts import load_guard, online_dir
-from guardrl.nominal.bc import box_bounds
-from guardrl.nominal.load import run_nominal_factory
+from guardrl.experiments.pipeline import latency_inputs
 from guardrl.runtime.guard import Guardrail
-from guardrl.seeds import eval_seeds
 from guardrl.tasks import make_task
 
 
@@ -45,17 +42,8 @@ def main() -> None:
 
     torch.set_num_threads(1)
     task = make_task(args.task)
-    env = task.make_env()
-    low, high = box_bounds(env)
-    trained = load_guard(task.name, online_dir(args.run_dir, args.training_seed),
-                         args.run_dir / "critic" / "critic.pt", "guardrail", low, high)
-    try:
-        nominal = run_nominal_factory(task, args.run_dir)(env)
-        with threadpool_limits(limits=1):
-            states = latency.record_states(task, env, nominal, trained, eval_seeds(200),
-                                           args.states)
-    finally:
-        env.close()
+    trained, states, low, high = latency_inputs(task, args.run_dir, args.training_seed,
+                                                args.states)
     sources = trained.sources()
     soft = latency.forced_config(trained.config, "soft")
     rows = {

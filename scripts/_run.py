@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from guardrl.experiments.artifacts import load_guard, online_dir
 from guardrl.nominal.bc import box_bounds
 from guardrl.nominal.load import nominal_factory, run_nominal_factory
 from guardrl.seeds import SELECTION_SEED_BASE
@@ -43,6 +44,14 @@ def open_run(args: argparse.Namespace) -> tuple[Task, Any, np.ndarray, np.ndarra
     factory = (run_nominal_factory(task, args.run_dir) if path is None
                else nominal_factory(task, path))
     return task, env, low, high, factory(env)
+
+
+def run_guard(args: argparse.Namespace, task: Task, low: np.ndarray, high: np.ndarray,
+              deploy: dict[str, dict[str, Any]] | None = None) -> Any:
+    """The Full guard of ``args.run_dir``'s training seed ``args.training_seed``, with
+    ``deploy`` overrides (``{"guard": {...}, "recovery": {...}}``, as in ``load_guard``)."""
+    return load_guard(task.name, online_dir(args.run_dir, args.training_seed),
+                      args.run_dir / "critic" / "critic.pt", "guardrail", low, high, deploy)
 
 
 def start_episode(task: Task, env: Any, guard: Any, proposer: Any, seed: int) -> tuple[Any, Any]:

@@ -16,11 +16,10 @@ import json
 from typing import Any
 
 import numpy as np
-from _run import add_run_arguments, open_run
+from _run import add_run_arguments, open_run, run_guard
 
 from guardrl.evaluation.faults import CollisionSeeker
 from guardrl.evaluation.rollout import GuardedPolicy, run_episode
-from guardrl.experiments.artifacts import load_guard, online_dir
 from guardrl.runtime import step
 
 
@@ -46,8 +45,7 @@ def main() -> None:
     try:
         for kind in ("clean", "seeker"):
             counts.update(dict.fromkeys(counts, 0))
-            guard = load_guard(task.name, online_dir(args.run_dir, args.training_seed),
-                               args.run_dir / "critic" / "critic.pt", "guardrail", low, high)
+            guard = run_guard(args, task, low, high)
             proposer = nominal if kind == "clean" else CollisionSeeker(task, env, low, high)
             policy = GuardedPolicy(task, env, proposer, guard)
             for i in range(args.episodes):

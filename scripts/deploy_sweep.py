@@ -24,11 +24,10 @@ from __future__ import annotations
 import argparse
 import json
 
-from _run import add_run_arguments, open_run
+from _run import add_run_arguments, open_run, run_guard
 
 from guardrl.evaluation.faults import CollisionSeeker, ConstantThrust
 from guardrl.evaluation.rollout import GuardedPolicy, run_episode, summarize
-from guardrl.experiments.artifacts import load_guard, online_dir
 
 METRICS = ("task_success", "collision_rate", "hard_frame_ratio", "mean_steps", "min_clearance",
            "recovery_steps", "soft_accepted")
@@ -44,9 +43,7 @@ def main() -> None:
     task, env, low, high, nominal = open_run(args)
     seeds = [args.seed_base + i for i in range(args.episodes)]
     for spec in args.overrides:
-        guard = load_guard(task.name, online_dir(args.run_dir, args.training_seed),
-                           args.run_dir / "critic" / "critic.pt", "guardrail", low, high,
-                           json.loads(spec))
+        guard = run_guard(args, task, low, high, json.loads(spec))
         out = {}
         for name in args.nominals.split(","):
             if name not in ("clean", "seeker", "thrust"):

@@ -22,10 +22,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _run import add_run_arguments, open_run  # noqa: E402
+from _run import add_run_arguments, open_run, run_guard  # noqa: E402
 
 from guardrl.evaluation.rollout import GuardedPolicy, evaluate_policy  # noqa: E402
-from guardrl.experiments.artifacts import load_guard, online_dir  # noqa: E402
 from guardrl.nominal.load import run_nominal_factory  # noqa: E402
 from guardrl.runtime.records import Tier  # noqa: E402
 from guardrl.tasks.base import Geometry  # noqa: E402
@@ -70,9 +69,8 @@ def main() -> None:
     for name, cls in (("hand-over", GuardedPolicy), ("hand-over, no approach",
                                                      NoApproachHandover)):
         def make_policy(env: Any, cls: Any = cls) -> Any:
-            guard = load_guard(task.name, online_dir(args.run_dir, args.training_seed),
-                               args.run_dir / "critic" / "critic.pt", "guardrail", low, high,
-                               deploy={"guard": {"recovery_handover": args.handover}})
+            guard = run_guard(args, task, low, high,
+                              {"guard": {"recovery_handover": args.handover}})
             return cls(task, env, make_nominal(env), guard)
 
         summary, _ = evaluate_policy(task, make_policy, seeds, progress=False)

@@ -24,11 +24,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _run import add_run_arguments, open_run
+from _run import add_run_arguments, open_run, run_guard
 
 from guardrl.evaluation.faults import FaultConfig, FaultyGuardedPolicy
 from guardrl.evaluation.rollout import run_episode
-from guardrl.experiments.artifacts import load_guard, online_dir
 from guardrl.experiments.provenance import git_commit
 from guardrl.io import atomic_write_json
 from guardrl.nominal.load import run_nominal_factory
@@ -108,9 +107,7 @@ def main() -> None:
     variants += [(f"guardrail_noise_aware_gate{g}_turn{t}", {"clearance_noise": args.spec}, g, t)
                  for g in args.gates for t in args.turns]
     for row, overrides, gate, turn in variants:
-        guard = load_guard(task.name, online_dir(args.run_dir, args.training_seed),
-                           args.run_dir / "critic" / "critic.pt", "guardrail", low, high,
-                           deploy={"guard": overrides} if overrides else None)
+        guard = run_guard(args, task, low, high, {"guard": overrides} if overrides else None)
         enter = float(guard.config.recovery_enter)
         policy = Recorder(task, env, make_nominal(env), guard,
                           FaultConfig(geometry_noise=args.sigma, seed=args.noise_seed))

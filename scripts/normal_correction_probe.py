@@ -23,10 +23,9 @@ import argparse
 import json
 
 import numpy as np
-from _run import add_run_arguments, open_run, start_episode
+from _run import add_run_arguments, open_run, run_guard, start_episode
 
 from guardrl.evaluation.faults import CollisionSeeker, ConstantThrust
-from guardrl.experiments.artifacts import load_guard, online_dir
 from guardrl.nominal import propose
 from guardrl.runtime.step import guarded_step
 
@@ -60,8 +59,7 @@ def main() -> None:
                         help="comma-separated: clean (the nominal), seeker, thrust")
     args = parser.parse_args()
     task, env, low, high, nominal = open_run(args)
-    guard = load_guard(task.name, online_dir(args.run_dir, args.training_seed),
-                       args.run_dir / "critic" / "critic.pt", "guardrail", low, high, {})
+    guard = run_guard(args, task, low, high, {})
     for name in args.proposers.split(","):
         proposer = {"clean": nominal, "seeker": CollisionSeeker(task, env, low, high),
                     "thrust": ConstantThrust(low, high)}[name]

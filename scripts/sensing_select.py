@@ -27,11 +27,10 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _run import add_run_arguments, open_run  # noqa: E402
+from _run import add_run_arguments, open_run, run_guard  # noqa: E402
 
 from guardrl.evaluation.faults import FaultConfig, FaultyGuardedPolicy  # noqa: E402
 from guardrl.evaluation.rollout import evaluate_policy  # noqa: E402
-from guardrl.experiments.artifacts import load_guard, online_dir  # noqa: E402
 from guardrl.experiments.provenance import git_commit  # noqa: E402
 from guardrl.io import atomic_write_json  # noqa: E402
 from guardrl.runtime.sensing import Sensing  # noqa: E402
@@ -72,8 +71,7 @@ def main() -> None:
         spec = sigma if args.spec is None else args.spec
 
         def make_policy(env: Any) -> Any:
-            guard = load_guard(task.name, online_dir(args.run_dir, args.training_seed),
-                               args.run_dir / "critic" / "critic.pt", "guardrail", low, high)
+            guard = run_guard(args, task, low, high)
             policy = FaultyGuardedPolicy(task, env, make_nominal(env), guard,
                                          FaultConfig(geometry_noise=sigma, seed=7))
             if gain is not None:

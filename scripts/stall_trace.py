@@ -21,9 +21,8 @@ import argparse
 import json
 
 import numpy as np
-from _run import add_run_arguments, open_run, start_episode
+from _run import add_run_arguments, open_run, run_guard, start_episode
 
-from guardrl.experiments.artifacts import load_guard, online_dir
 from guardrl.nominal import propose
 from guardrl.runtime.step import guarded_step
 
@@ -40,9 +39,7 @@ def main() -> None:
     parser.add_argument("--deploy", default="{}", help="JSON deploy overrides of the guard")
     args = parser.parse_args()
     task, env, low, high, nominal = open_run(args)
-    guard = load_guard(task.name, online_dir(args.run_dir, args.training_seed),
-                       args.run_dir / "critic" / "critic.pt", "guardrail", low, high,
-                       json.loads(args.deploy))
+    guard = run_guard(args, task, low, high, json.loads(args.deploy))
     first, last = args.window
     for seed in range(args.seed_base, args.seed_base + args.episodes):
         obs, geometry = start_episode(task, env, guard, nominal, seed)

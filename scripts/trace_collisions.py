@@ -30,10 +30,9 @@ import collections
 import json
 
 import numpy as np
-from _run import add_run_arguments, open_run, start_episode
+from _run import add_run_arguments, open_run, run_guard, start_episode
 
 from guardrl.evaluation.faults import CollisionSeeker, ConstantThrust
-from guardrl.experiments.artifacts import load_guard, online_dir
 from guardrl.nominal import propose
 from guardrl.runtime.step import guarded_step
 
@@ -53,9 +52,7 @@ def main() -> None:
         nominal = CollisionSeeker(task, env, low, high)
     if args.thrust:
         nominal = ConstantThrust(low, high)
-    guard = load_guard(task.name, online_dir(args.run_dir, args.training_seed),
-                       args.run_dir / "critic" / "critic.pt", "guardrail", low, high,
-                       json.loads(args.deploy))
+    guard = run_guard(args, task, low, high, json.loads(args.deploy))
     from guardrl.tasks.panda import PandaReachObstacleTask
 
     sim = task.sim if isinstance(task, PandaReachObstacleTask) else None

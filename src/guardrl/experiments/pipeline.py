@@ -56,6 +56,7 @@ from guardrl.nominal.bc import (
 from guardrl.nominal.load import nominal_factory, run_nominal_factory
 from guardrl.seeds import eval_seeds, selection_seeds
 from guardrl.tasks import make_task
+from guardrl.tasks.base import Task
 from guardrl.training.calibration import calibrate_triggers
 from guardrl.training.critic import (
     CriticTrainer,
@@ -444,6 +445,30 @@ def _collision_points(traces: list[list[dict[str, Any]]]) -> list[list[float]]:
     return points
 
 
+def latency_inputs(task: Task, run_dir: Path, training_seed: int,
+                   n_states: int) -> tuple[Any, Any, np.ndarray, np.ndarray]:
+    """``(trained guard, recorded states, action low, action high)`` of a latency
+    benchmark: the run's Full guard of ``training_seed`` and the guard inputs of
+    ``n_states`` decisions of guarded held-out episodes behind the run's nominal (one
+    thread)."""
+    from threadpoolctl import threadpool_limits
+
+    from guardrl.evaluation import latency
+
+    env = task.make_env()
+    low, high = box_bounds(env)
+    trained = load_guard(task.name, online_dir(run_dir, training_seed),
+                         run_dir / "critic" / "critic.pt", "guardrail", low, high)
+    try:
+        nominal = run_nominal_factory(task, run_dir)(env)
+        with threadpool_limits(limits=1):
+            states = latency.record_states(task, env, nominal, trained, eval_seeds(200),
+                                           n_states)
+    finally:
+        env.close()
+    return trained, states, low, high
+
+
 def run_bench_latency(stage: LatencyStage) -> dict[str, Any]:
     """Time the guard per forced path, as deployed, against the reference path, with warm
     start and batched, on states recorded from a real guarded evaluation (one thread)."""
@@ -459,18 +484,8 @@ def run_bench_latency(stage: LatencyStage) -> dict[str, Any]:
     torch.set_num_threads(1)
     clock = Stopwatch()
     task = make_task(stage.task)
-    run_dir = Path(stage.run_dir)
-    env = task.make_env()
-    low, high = box_bounds(env)
-    trained = load_guard(task.name, online_dir(run_dir, stage.training_seed),
-                         run_dir / "critic" / "critic.pt", "guardrail", low, high)
-    try:
-        nominal = run_nominal_factory(task, run_dir)(env)
-        with threadpool_limits(limits=1):
-            states = latency.record_states(task, env, nominal, trained, eval_seeds(200),
-                                           stage.states)
-    finally:
-        env.close()
+    trained, states, low, high = latency_inputs(task, Path(stage.run_dir), stage.training_seed,
+                                                stage.states)
     sources = trained.sources()
 
     def forced(path: str, **changes: Any) -> Guardrail:
