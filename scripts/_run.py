@@ -11,6 +11,7 @@ import numpy as np
 from guardrl.experiments.artifacts import load_guard, online_dir
 from guardrl.nominal.bc import box_bounds
 from guardrl.nominal.load import nominal_factory, run_nominal_factory
+from guardrl.runtime.config import VARIANTS
 from guardrl.seeds import SELECTION_SEED_BASE
 from guardrl.tasks import make_task
 from guardrl.tasks.base import Task
@@ -29,6 +30,8 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--nominal", type=Path, default=None,
                         help="the nominal instead of RUN/nominal/actor.pt (as guardrl evaluate "
                              "--nominal: a guardrl checkpoint or an SB3 zip)")
+    parser.add_argument("--variant", default="guardrail", choices=sorted(VARIANTS),
+                        help="the guard variant that run_guard loads (default: guardrail)")
 
 
 def open_run(args: argparse.Namespace) -> tuple[Task, Any, np.ndarray, np.ndarray, Any]:
@@ -48,10 +51,12 @@ def open_run(args: argparse.Namespace) -> tuple[Task, Any, np.ndarray, np.ndarra
 
 def run_guard(args: argparse.Namespace, task: Task, low: np.ndarray, high: np.ndarray,
               deploy: dict[str, dict[str, Any]] | None = None) -> Any:
-    """The Full guard of ``args.run_dir``'s training seed ``args.training_seed``, with
-    ``deploy`` overrides (``{"guard": {...}, "recovery": {...}}``, as in ``load_guard``)."""
+    """The guard of ``args.run_dir``'s training seed ``args.training_seed`` (the variant
+    ``--variant``, Full by default), with ``deploy`` overrides (``{"guard": {...},
+    "recovery": {...}}``, as in ``load_guard``)."""
     return load_guard(task.name, online_dir(args.run_dir, args.training_seed),
-                      args.run_dir / "critic" / "critic.pt", "guardrail", low, high, deploy)
+                      args.run_dir / "critic" / "critic.pt", getattr(args, "variant", "guardrail"),
+                      low, high, deploy)
 
 
 def start_episode(task: Task, env: Any, guard: Any, proposer: Any, seed: int) -> tuple[Any, Any]:

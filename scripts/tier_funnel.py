@@ -1195,7 +1195,6 @@ def main() -> None:
     f = sub.add_parser("funnel", parents=[common], help="record the tier funnel")
     add_run_arguments(f)
     f.add_argument("--branches", action="store_true", help="MC_N / MC_G branch rollouts")
-    f.add_argument("--variant", default="guardrail", help="guardrail, soft_only, ...")
     f.add_argument("--deploy", default="trained",
                    help=f"deployment overrides: one of {', '.join(DEPLOYS)} or JSON")
     f.add_argument("--soft-critic", default="online", choices=("online", "reference"))

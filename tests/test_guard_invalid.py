@@ -205,3 +205,13 @@ def test_bad_on_invalid_is_a_config_error(bad: object) -> None:
 def test_bad_recovery_release_is_a_config_error(bad: object) -> None:
     with pytest.raises(ConfigError, match="recovery_release.*'exit', 'settled'"):
         GuardConfig(recovery_release=bad)  # type: ignore[arg-type]
+
+
+def test_deploy_override_that_contradicts_the_variant_is_refused() -> None:
+    """A deploy override may not silently lose to the variant's own switches: asking the
+    Full guard for ``recovery: False`` is an error that names the variant to use."""
+    args = ("pointmaze-medium", ROOT / "online" / "seed0", ROOT / "critic" / "critic.pt")
+    with pytest.raises(ConfigError, match="soft_only|variant 'guardrail'"):
+        artifacts.load_guard(*args, "guardrail", LOW, HIGH, {"guard": {"recovery": False}})
+    guard = artifacts.load_guard(*args, "soft_only", LOW, HIGH, {"guard": {"recovery": False}})
+    assert guard.config.recovery is False and guard.config.soft_correction is True

@@ -113,6 +113,13 @@ def load_guard(task_name: str, out: Path, reference_critic: Path, variant: str,
     unknown = set(deploy) - {"guard", "recovery"}
     if unknown:
         raise ConfigError(f"deploy overrides take 'guard' and 'recovery', got {sorted(unknown)}")
+    clash = {k: v for k, v in deploy.get("guard", {}).items()
+             if k in VARIANTS[variant] and v != VARIANTS[variant][k]}
+    if clash:
+        raise ConfigError(
+            f"deploy override guard {clash} contradicts the variant {variant!r} "
+            f"({VARIANTS[variant]}); choose the variant instead of overriding its switches"
+        )
     triggers: dict[str, Any] = {}
     if calibrated and (out / TRIGGERS_FILE).is_file():
         triggers = json.loads((out / TRIGGERS_FILE).read_text())["guard"]
