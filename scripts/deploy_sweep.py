@@ -53,7 +53,8 @@ def main() -> None:
             policy = proposer if args.unguarded else GuardedPolicy(task, env, proposer, guard)
             summary = summarize([run_episode(task, env, policy, s) for s in seeds])
             out[name] = {k: round(summary[k], 4) for k in METRICS}
-        print(json.dumps({"run": str(args.run_dir), "override": json.loads(spec),  # noqa: T201
+        print(json.dumps({"run": str(args.run_dir), "variant": args.variant,  # noqa: T201
+                          "override": json.loads(spec),
                           "motion_gate": args.motion_gate, "unguarded": args.unguarded,
                           "seed_base": args.seed_base, **out}),
               flush=True)
