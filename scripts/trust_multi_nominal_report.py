@@ -4,7 +4,8 @@ apply the selection rule of ``results/ablations/trust_multi_nominal/README.json`
     python scripts/trust_multi_nominal_report.py results/ablations/trust_multi_nominal
 
 Prints a Markdown table per maze (Full's clean task success, collision rate and mean steps
-behind each nominal and radius, the nominal alone, the seeker and thrust collision rates)
+behind each nominal and radius, the nominal alone, the seeker and thrust collision rates,
+and Soft-only's rows from the ``soft_only_*.jsonl`` files when they are there)
 and the radius the rule picks, and writes the same as ``summary.json`` / ``summary.md``.
 """
 
@@ -47,6 +48,11 @@ def main() -> None:
             values = [r[metric] for r in cells.get((name, key, proposer), [])]
             return sum(values) / len(values) if values else None
 
+        soft: dict = collections.defaultdict(list)  # (nominal, radius) -> per-seed clean rows
+        for path in sorted(args.folder.glob(f"soft_only_pointmaze-{maze}_seed*.jsonl")):
+            for line in path.read_text().splitlines():
+                row = json.loads(line)
+                soft[(row["nominal_name"], _radius(row["override"]))].append(row["clean"])
         nominals = sorted({k[0] for k in cells}, key=lambda n: (n != "trained", n))
         table = {"seeds": len(files), "nominals": {}}
         worst_gap = {r: 0.0 for r in RADII}
@@ -95,6 +101,22 @@ def main() -> None:
                 lines.append(f"| {r} | {e['seeker_collision_rate']:.3f} | "
                              f"{e['thrust_collision_rate']:.3f} | {e['recovery_steps']:.2f} | "
                              f"{e['soft_accepted']:.1f} |")
+        if soft:
+            table["soft_only"] = {}
+            lines += ["", "| Soft-only behind | " + " | ".join(
+                f"δ {r}: success / collision rate (× the nominal's)" for r in RADII) + " |",
+                "|---|" + "---|" * len(RADII)]
+            for name in sorted({k[0] for k in soft}, key=lambda n: (n != "trained", n)):
+                alone = mean(name, "alone", "clean", "collision_rate")
+                cols, entry = [], {}
+                for r in RADII:
+                    rows = soft[(name, r)]
+                    ok = sum(x["task_success"] for x in rows) / len(rows)
+                    hit = sum(x["collision_rate"] for x in rows) / len(rows)
+                    entry[r] = {"task_success": ok, "collision_rate": hit, "guards": len(rows)}
+                    cols.append(f"{ok:.3f} / {hit:.3f} ({hit / alone:.2f}×)")
+                table["soft_only"][name] = entry
+                lines.append(f"| {name} | " + " | ".join(cols) + " |")
         lines += ["", "Worst success gap to the nominal alone: "
                   + ", ".join(f"δ {r}: {worst_gap[r]:+.3f}" for r in RADII)
                   + f". Passing rule (1): {passing or 'none'}. **Pick: δ {pick}.**", ""]
