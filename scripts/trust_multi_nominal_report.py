@@ -5,7 +5,8 @@ apply the selection rule of ``results/ablations/trust_multi_nominal/README.json`
 
 Prints a Markdown table per maze (Full's clean task success, collision rate and mean steps
 behind each nominal and radius, the nominal alone, the seeker and thrust collision rates,
-and Soft-only's rows from the ``soft_only_*.jsonl`` files when they are there)
+Soft-only's rows from the ``soft_only_*.jsonl`` files and the pushed episodes of
+``scripts/select_trust_pushed.sh`` (``pushed_*.jsonl``) when they are there)
 and the radius the rule picks, and writes the same as ``summary.json`` / ``summary.md``.
 """
 
@@ -117,6 +118,20 @@ def main() -> None:
                     cols.append(f"{ok:.3f} / {hit:.3f} ({hit / alone:.2f}×)")
                 table["soft_only"][name] = entry
                 lines.append(f"| {name} | " + " | ".join(cols) + " |")
+        pushed: dict = collections.defaultdict(int)  # radius -> episodes with a hard frame
+        pushed_n: dict = collections.defaultdict(int)
+        for path in sorted(args.folder.glob(f"pushed_pointmaze-{maze}_seed*.jsonl")):
+            for line in path.read_text().splitlines():
+                row = json.loads(line)
+                if "guardrail" in row:  # the per-row line of perturbed_collisions.py
+                    pushed[row["trust_radius"]] += row["guardrail"]["episodes_with_hard_frames"]
+                    pushed_n[row["trust_radius"]] += row["guardrail"]["episodes"]
+        if pushed_n:
+            table["pushed_episodes_with_hard_frames"] = {
+                str(r): [pushed[r], pushed_n[r]] for r in RADII if pushed_n[r]}
+            lines += ["", "Pushed selection episodes with a hard frame (Full): " + ", ".join(
+                f"δ {r}: {pushed[r]} / {pushed_n[r]}" for r in RADII if pushed_n[r])
+                + " (not part of the rule)."]
         lines += ["", "Worst success gap to the nominal alone: "
                   + ", ".join(f"δ {r}: {worst_gap[r]:+.3f}" for r in RADII)
                   + f". Passing rule (1): {passing or 'none'}. **Pick: δ {pick}.**", ""]
