@@ -55,8 +55,7 @@ def run_guard(args: argparse.Namespace, task: Task, low: np.ndarray, high: np.nd
     ``--variant``, Full by default), with ``deploy`` overrides (``{"guard": {...},
     "recovery": {...}}``, as in ``load_guard``)."""
     return load_guard(task.name, online_dir(args.run_dir, args.training_seed),
-                      args.run_dir / "critic" / "critic.pt", getattr(args, "variant", "guardrail"),
-                      low, high, deploy)
+                      args.run_dir / "critic" / "critic.pt", args.variant, low, high, deploy)
 
 
 def start_episode(task: Task, env: Any, guard: Any, proposer: Any, seed: int) -> tuple[Any, Any]:

@@ -1,8 +1,9 @@
 """How fast the ball is approaching when a Recovery lock starts, Full against
 Recovery-only, on selection-pool episodes: is an emergency behind the soft tier a faster
 one? For each variant it runs ``EPISODES`` episodes of training seed ``--training-seed``
-and, at every Recovery entry (the first step of a lock), records the approach speed v_app,
-the clearance and the lock's length; prints one JSON line per variant::
+and, at every Recovery entry (the first step of a lock), records the approach speed v_app
+and the clearance, and counts the Recovery steps per entry; prints one JSON line per
+variant::
 
     python scripts/recovery_entry_speed.py pointmaze-medium RUN 50 --training-seed 0
 """
@@ -30,27 +31,20 @@ def main() -> None:
         args.variant = variant
         guard = run_guard(args, task, low, high)
         policy = GuardedPolicy(task, env, nominal, guard)
-        speeds, clearances, locks, steps = [], [], [], 0
+        speeds, clearances, steps = [], [], 0
         for seed in seeds:
             obs, geometry = start_episode(task, env, guard, nominal, seed)
-            lock = 0
             for _ in range(task.max_episode_steps):
                 geometry = task.geometry(env, obs)
                 action = policy.act(obs, geometry)
-                in_recovery = policy.last_tier == Tier.RECOVERY
-                if in_recovery and policy.last_lock_steps == 1:
-                    speeds.append(float(geometry.approach_speed))
-                    clearances.append(float(geometry.clearance))
-                    if lock:
-                        locks.append(lock)
-                    lock = 0
-                lock += int(in_recovery)
-                steps += int(in_recovery)
+                if policy.last_tier == Tier.RECOVERY:
+                    steps += 1
+                    if policy.last_lock_steps == 1:  # the first step of a lock
+                        speeds.append(float(geometry.approach_speed))
+                        clearances.append(float(geometry.clearance))
                 obs, _, terminated, truncated, _ = env.step(action)
                 if terminated or truncated:
                     break
-            if lock:
-                locks.append(lock)
         s = np.asarray(speeds)
         print(json.dumps({  # noqa: T201
             "variant": variant, "training_seed": args.training_seed, "episodes": len(seeds),

@@ -7,7 +7,9 @@ row is the same for every training seed) and, for each guarded row, groups the
         --out results/ablations/time_cost/by_nominal_contacts_medium.json
 
 Writes the table as JSON (and a scatter of extra steps against the nominal's collisions
-next to it, ``.png``) and prints it.
+next to it, ``.png``) and prints it. ``per_recovery_step`` adds the task time each Recovery
+step costs: Recovery-only's over the nominal, and Full's over Soft-only on the same pairs,
+split by whether Soft-only collided in the episode.
 """
 
 from __future__ import annotations
@@ -21,6 +23,37 @@ BINS = ((0, 0), (1, 20), (21, 10**9))
 
 def _label(low: int, high: int) -> str:
     return f"{low}" if low == high else (f"{low}+" if high >= 10**9 else f"{low}-{high}")
+
+
+def _per_recovery_step(per_episode: dict, nominal: dict) -> dict:
+    """Task time per Recovery step: Recovery-only's extra steps over the nominal, and Full's
+    over Soft-only on the same (training seed, episode) pairs, split by whether Soft-only
+    collided in that episode."""
+    if not {"guardrail", "soft_only", "recovery_only"} <= set(per_episode):
+        return {}
+
+    def flat(method: str) -> list[dict]:
+        return [e for seed_rows in per_episode[method] for e in seed_rows]
+
+    def ratio(extra: float, recovery: float) -> float | None:
+        return round(extra / recovery, 2) if recovery else None
+
+    rec = flat("recovery_only")
+    out = {"recovery_only_over_nominal": ratio(
+        sum(e["steps"] - nominal[e["seed"]]["steps"] for e in rec),
+        sum(e["recovery_steps"] for e in rec))}
+    pairs = list(zip(flat("guardrail"), flat("soft_only"), strict=True))
+    for label, keep in (("all", lambda s: True), ("soft_only_collided", lambda s: s > 0),
+                        ("soft_only_collision_free", lambda s: s == 0)):
+        group = [(f, s) for f, s in pairs if keep(s["collisions"])]
+        extra = sum(f["steps"] - s["steps"] for f, s in group)
+        recovery = sum(f["recovery_steps"] for f, _ in group)
+        out[f"full_over_soft_only_{label}"] = {
+            "pairs": len(group),
+            "extra_steps_per_episode": round(extra / len(group), 2) if group else None,
+            "recovery_steps_per_episode": round(recovery / len(group), 2) if group else None,
+            "steps_per_recovery_step": ratio(extra, recovery)}
+    return out
 
 
 def main() -> None:
@@ -60,6 +93,7 @@ def main() -> None:
         table["methods"][method] = out
         points[method] = [(nominal[e["seed"]]["collisions"],
                            e["steps"] - nominal[e["seed"]]["steps"]) for e in rows]
+    table["per_recovery_step"] = _per_recovery_step(per_episode, nominal)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(table, indent=2) + "\n")
     print(json.dumps(table, indent=2))  # noqa: T201

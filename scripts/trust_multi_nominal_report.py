@@ -6,7 +6,8 @@ apply the selection rule of ``results/ablations/trust_multi_nominal/README.json`
 Prints a Markdown table per maze (Full's clean task success, collision rate and mean steps
 behind each nominal and radius, the nominal alone, the seeker and thrust collision rates,
 Soft-only's rows from the ``soft_only_*.jsonl`` files and the pushed episodes of
-``scripts/select_trust_pushed.sh`` (``pushed_*.jsonl``) when they are there)
+``scripts/select_trust_pushed.sh`` (``pushed_*.jsonl``, and ``pushed_retrained*`` of
+retrained guards) when they are there)
 and the radius the rule picks, and writes the same as ``summary.json`` / ``summary.md``.
 """
 
@@ -120,17 +121,21 @@ def main() -> None:
                 lines.append(f"| {name} | " + " | ".join(cols) + " |")
         pushed: dict = collections.defaultdict(int)  # radius -> episodes with a hard frame
         pushed_n: dict = collections.defaultdict(int)
-        for path in sorted(args.folder.glob(f"pushed_pointmaze-{maze}_seed*.jsonl")):
+        files = [*sorted(args.folder.glob(f"pushed_pointmaze-{maze}_seed*.jsonl")),
+                 *sorted(args.folder.glob(f"pushed_retrained*_pointmaze-{maze}.jsonl"))]
+        for path in files:
             for line in path.read_text().splitlines():
                 row = json.loads(line)
                 if "guardrail" in row:  # the per-row line of perturbed_collisions.py
-                    pushed[row["trust_radius"]] += row["guardrail"]["episodes_with_hard_frames"]
-                    pushed_n[row["trust_radius"]] += row["guardrail"]["episodes"]
+                    key = (f"retrained {row['trained_trust_radius']}"
+                           if "trained_trust_radius" in row else row["trust_radius"])
+                    pushed[key] += row["guardrail"]["episodes_with_hard_frames"]
+                    pushed_n[key] += row["guardrail"]["episodes"]
         if pushed_n:
             table["pushed_episodes_with_hard_frames"] = {
-                str(r): [pushed[r], pushed_n[r]] for r in RADII if pushed_n[r]}
+                str(r): [pushed[r], pushed_n[r]] for r in pushed_n}
             lines += ["", "Pushed selection episodes with a hard frame (Full): " + ", ".join(
-                f"δ {r}: {pushed[r]} / {pushed_n[r]}" for r in RADII if pushed_n[r])
+                f"δ {r}: {pushed[r]} / {pushed_n[r]}" for r in pushed_n)
                 + " (not part of the rule)."]
         lines += ["", "Worst success gap to the nominal alone: "
                   + ", ".join(f"δ {r}: {worst_gap[r]:+.3f}" for r in RADII)
